@@ -1,0 +1,1 @@
+"""Baselines behind GenIL's Method interface: T-REX, D-REX and BC."""

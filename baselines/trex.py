@@ -1,0 +1,27 @@
+"""T-REX (Brown et al., 2019) in the paper's limited-data setting.
+
+The two demos ranked by their order only (bad below good): one ranked pair
+of trajectories, the same snippet sampler and the same reward learner as
+GenIL. Observation only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from genil.config import ExperimentConfig
+from genil.data import StateOnlyDemos
+from genil.methods import LearnedReward, learn_reward
+from genil.progress import Log
+from genil.ranking import RankedSet
+from genil.tasks import Task
+
+
+class TREX:
+    name = "trex"
+    observation_only = True
+    sections = ("snippets", "reward")
+
+    def fit(self, demos: StateOnlyDemos, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
+        ranked = RankedSet.from_observations([demos.bad, demos.good], [0.0, 1.0], origins=["demo", "demo"])
+        return learn_reward(ranked, task, config, rng, log)

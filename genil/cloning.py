@@ -1,0 +1,115 @@
+"""Behaviour cloning: a supervised policy on one demonstration's (state, action) pairs.
+
+MuJoCo: an MLP regressing the continuous action (MSE), outputs clipped to the
+action bounds. Atari: the Nature-DQN CNN classifying the discrete action
+(cross-entropy) on masked-free frame stacks, as in D-REX. Used by the BC
+baseline and by D-REX's first step. Needs actions, so only methods that are
+allowed to see them (BC, D-REX) call it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from genil.config import BCConfig
+from genil.data import Trajectory
+from genil.seeding import child_seed
+from genil.tasks import Task
+
+
+def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    width = in_dim
+    for _ in range(layers):
+        modules += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    modules.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*modules)
+
+
+class NatureCnn(nn.Module):
+    """Nature-DQN torso on (B, 84, 84, 4) uint8 frame stacks, then a linear head."""
+
+    def __init__(self, n_outputs: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(4, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(64 * 7 * 7, 512), nn.ReLU(),
+            nn.Linear(512, n_outputs),
+        )
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        return self.net(frames.permute(0, 3, 1, 2).float() / 255.0)
+
+
+@dataclass
+class ClonedPolicy:
+    """A trained BC policy. ``act`` maps (B, *obs_shape) -> (B, *act_shape) actions.
+
+    With ``noise = eps``, each action is replaced with probability eps by a
+    uniformly random one (epsilon-greedy for discrete actions).
+    """
+
+    network: nn.Module
+    discrete: bool
+    n_actions: int
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
+        output = self.network(torch.as_tensor(obs if self.discrete else np.asarray(obs, dtype=np.float32)))
+        if self.discrete:
+            actions = output.argmax(dim=1).numpy()
+        else:
+            actions = np.clip(output.numpy(), self.low, self.high)
+        if noise > 0:
+            if rng is None:
+                raise ValueError("a noisy ClonedPolicy.act needs an rng")
+            random_rows = rng.random(len(actions)) < noise
+            if random_rows.any():
+                if self.discrete:
+                    actions[random_rows] = rng.integers(0, self.n_actions, size=int(random_rows.sum()))
+                else:
+                    actions[random_rows] = rng.uniform(self.low, self.high, size=(int(random_rows.sum()), self.n_actions))
+        return actions
+
+
+def train_bc(demo: Trajectory, task: Task, config: BCConfig, rng: np.random.Generator) -> ClonedPolicy:
+    """Fit a policy to ``demo``'s (observation, action) pairs with Adam."""
+    import gymnasium as gym
+
+    env = task.make_env()
+    action_space = env.action_space
+    env.close()
+    discrete = isinstance(action_space, gym.spaces.Discrete)
+    n_actions = int(action_space.n) if discrete else int(np.prod(action_space.shape))
+    with torch.random.fork_rng():
+        torch.manual_seed(child_seed(rng))
+        if task.domain == "atari":
+            network: nn.Module = NatureCnn(n_actions)
+        else:
+            network = _mlp(int(np.prod(demo.observations.shape[1:])), n_actions, config.hidden_size, config.n_hidden_layers)
+    observations = torch.as_tensor(demo.observations if discrete else demo.observations.astype(np.float32))
+    targets = torch.as_tensor(demo.actions.astype(np.int64) if discrete else demo.actions.astype(np.float32))
+    loss_fn: nn.Module = nn.CrossEntropyLoss() if discrete else nn.MSELoss()
+    optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
+    for _ in range(config.epochs):
+        order = rng.permutation(len(observations))
+        for start in range(0, len(order), config.batch_size):
+            batch = torch.as_tensor(order[start : start + config.batch_size])
+            loss = loss_fn(network(observations[batch]), targets[batch])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    network.eval()
+    if discrete:
+        return ClonedPolicy(network, True, n_actions)
+    return ClonedPolicy(network, False, n_actions, action_space.low.astype(np.float32), action_space.high.astype(np.float32))

@@ -1,0 +1,458 @@
+"""Frozen, validated configuration and the three scale presets.
+
+An :class:`ExperimentConfig` is everything one run needs besides the task,
+method and seed. It is built from a preset (``smoke``, ``small``, ``paper``)
+for a task's domain, optionally changed with ``section.field=value``
+overrides (typed by the dataclass annotations; nothing is ``eval``-ed), and
+saved as JSON beside every result.
+
+Checkpoints are counted in PPO updates (one update = ``n_envs * n_steps``
+environment steps), as in the paper: "checkpointed every 20 training steps",
+demos from checkpoints 40 and 220 (MuJoCo) or 400 and 1000 (Atari).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from genil.errors import ConfigError, require
+from genil.genetic import GeneticConfig
+from genil.ranking import SnippetConfig
+from genil.reward import RewardConfig
+from genil.tasks import Task, get_task
+
+PRESETS = ("smoke", "small", "paper")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn)."""
+
+    n_steps: int = 2048
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
+
+    def __post_init__(self) -> None:
+        for name in ("n_steps", "batch_size", "n_epochs"):
+            require(getattr(self, name) >= 1, f"ppo.{name}", f"must be >= 1, got {getattr(self, name)}")
+        require(self.learning_rate > 0, "ppo.learning_rate", f"must be > 0, got {self.learning_rate}")
+        require(0 < self.gamma <= 1, "ppo.gamma", f"must be in (0, 1], got {self.gamma}")
+        require(0 <= self.gae_lambda <= 1, "ppo.gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
+        require(self.clip_range > 0, "ppo.clip_range", f"must be > 0, got {self.clip_range}")
+        require(self.ent_coef >= 0, "ppo.ent_coef", f"must be >= 0, got {self.ent_coef}")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Demonstrator training and the trajectories recorded from its checkpoints.
+
+    The demonstrator is trained once per (task, preset, seed) and shared by
+    every method and seed, as in the paper. Rollouts use the stochastic policy.
+    """
+
+    seed: int = 0
+    n_envs: int = 1
+    updates: int = 488
+    checkpoint_every: int = 20
+    bad_checkpoint: int = 40
+    good_checkpoint: int = 220
+    unseen_checkpoints: tuple[int, ...] = (20, 60, 100, 140, 180, 260, 300, 340, 380, 420, 460, 480)
+    episodes_per_checkpoint: int = 1
+    max_episode_steps: int | None = None
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        require(self.n_envs >= 1, "demos.n_envs", f"must be >= 1, got {self.n_envs}")
+        require(self.updates >= 1, "demos.updates", f"must be >= 1, got {self.updates}")
+        require(self.checkpoint_every >= 1, "demos.checkpoint_every", f"must be >= 1, got {self.checkpoint_every}")
+        require(
+            self.episodes_per_checkpoint >= 1,
+            "demos.episodes_per_checkpoint",
+            f"must be >= 1, got {self.episodes_per_checkpoint}",
+        )
+        require(
+            self.max_episode_steps is None or self.max_episode_steps >= 1,
+            "demos.max_episode_steps",
+            f"must be >= 1 or None, got {self.max_episode_steps}",
+        )
+        require(
+            self.bad_checkpoint < self.good_checkpoint,
+            "demos.bad_checkpoint",
+            f"must be earlier than demos.good_checkpoint ({self.bad_checkpoint} >= {self.good_checkpoint})",
+        )
+        named = [("bad_checkpoint", self.bad_checkpoint), ("good_checkpoint", self.good_checkpoint)]
+        named += [(f"unseen_checkpoints[{i}]", c) for i, c in enumerate(self.unseen_checkpoints)]
+        for name, value in named:
+            require(
+                0 <= value <= self.updates and value % self.checkpoint_every == 0,
+                f"demos.{name}",
+                f"must be a multiple of demos.checkpoint_every ({self.checkpoint_every}) in 0..{self.updates}, got {value}",
+            )
+        require(
+            not {self.bad_checkpoint, self.good_checkpoint} & set(self.unseen_checkpoints),
+            "demos.unseen_checkpoints",
+            "must not contain the bad or good demo checkpoint",
+        )
+        require(len(self.unseen_checkpoints) >= 3, "demos.unseen_checkpoints", "needs at least 3 checkpoints")
+
+    @property
+    def checkpoints(self) -> tuple[int, ...]:
+        """Every checkpoint that is saved: 0, checkpoint_every, ..., up to ``updates``."""
+        return tuple(range(0, self.updates + 1, self.checkpoint_every))
+
+    @property
+    def timesteps(self) -> int:
+        return self.updates * self.n_envs * self.ppo.n_steps
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """PPO on a learned reward, evaluated on the true return.
+
+    ``n_models`` PPO policies are trained per learned reward (the paper's
+    "five models in each trial"). ``control_cost_weight`` adds
+    ``-w * ||a||^2`` to the learned reward on MuJoCo tasks, as the T-REX
+    reference code does; 0 (off) by default so the policy sees only what was
+    learned from observations.
+    """
+
+    updates: int = 480
+    n_envs: int = 1
+    n_models: int = 5
+    eval_episodes: int = 10
+    normalize_reward: bool = True
+    control_cost_weight: float = 0.0
+    max_episode_steps: int | None = None
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("updates", "n_envs", "n_models", "eval_episodes"):
+            require(getattr(self, name) >= 1, f"policy.{name}", f"must be >= 1, got {getattr(self, name)}")
+        require(
+            self.control_cost_weight >= 0,
+            "policy.control_cost_weight",
+            f"must be >= 0, got {self.control_cost_weight}",
+        )
+        require(
+            self.max_episode_steps is None or self.max_episode_steps >= 1,
+            "policy.max_episode_steps",
+            f"must be >= 1 or None, got {self.max_episode_steps}",
+        )
+
+    @property
+    def timesteps(self) -> int:
+        return self.updates * self.n_envs * self.ppo.n_steps
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Behaviour cloning (BC baseline, and D-REX's first step)."""
+
+    hidden_size: int = 256
+    n_hidden_layers: int = 2
+    epochs: int = 50
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_size"):
+            require(getattr(self, name) >= 1, f"bc.{name}", f"must be >= 1, got {getattr(self, name)}")
+        require(self.learning_rate > 0, "bc.learning_rate", f"must be > 0, got {self.learning_rate}")
+
+
+@dataclass(frozen=True)
+class DrexConfig:
+    """D-REX's automatically ranked rollouts: the BC policy with action noise.
+
+    Noise ``eps`` means: with probability eps take a uniformly random action
+    (epsilon-greedy for discrete actions, a uniform random action for
+    continuous ones). Less noise ranks higher.
+    """
+
+    noise_levels: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.02)
+    rollouts_per_level: int = 5
+    max_episode_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        require(len(self.noise_levels) >= 2, "drex.noise_levels", "needs at least 2 levels")
+        require(
+            all(0 <= eps <= 1 for eps in self.noise_levels),
+            "drex.noise_levels",
+            f"must all lie in [0, 1], got {self.noise_levels}",
+        )
+        require(len(set(self.noise_levels)) == len(self.noise_levels), "drex.noise_levels", "must be distinct")
+        require(self.rollouts_per_level >= 1, "drex.rollouts_per_level", f"must be >= 1, got {self.rollouts_per_level}")
+        require(
+            self.max_episode_steps is None or self.max_episode_steps >= 1,
+            "drex.max_episode_steps",
+            f"must be >= 1 or None, got {self.max_episode_steps}",
+        )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The resolved configuration of one run (besides task, method and seed)."""
+
+    preset: str
+    task: str
+    demos: DemoConfig
+    genetic: GeneticConfig
+    snippets: SnippetConfig
+    reward: RewardConfig
+    policy: PolicyConfig
+    bc: BCConfig
+    drex: DrexConfig
+
+    def __post_init__(self) -> None:
+        get_task(self.task)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ExperimentConfig:
+        return from_dict(cls, data, "config")
+
+    def section(self, name: str) -> Any:
+        return getattr(self, name)
+
+
+# ----------------------------------------------------------------------------
+# Presets. One code path, three sizes; budgets differ by domain.
+
+
+def _smoke(task: Task) -> dict[str, Any]:
+    if task.domain == "mujoco":
+        return dict(
+            # ~65k PPO steps: enough for a real spread of quality on both MuJoCo tasks.
+            demos=dict(
+                n_envs=1, updates=64, checkpoint_every=4, bad_checkpoint=8, good_checkpoint=36,
+                unseen_checkpoints=(0, 4, 12, 16, 20, 24, 28, 32, 40, 44, 48, 52, 56, 60, 64),
+                episodes_per_checkpoint=1, max_episode_steps=1000,
+                ppo=dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0),
+            ),
+            genetic=dict(n_offspring=12, n_ranks=6, crossover_step=9),
+            snippets=dict(n_pairs=600, min_length=20, max_length=60),
+            reward=dict(epochs=2),
+            policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2, max_episode_steps=200,
+                        ppo=dict(n_steps=256, batch_size=64, n_epochs=2)),
+            bc=dict(epochs=5),
+            drex=dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=2, max_episode_steps=200),
+        )
+    return dict(
+        demos=dict(
+            n_envs=1, updates=12, checkpoint_every=2, bad_checkpoint=4, good_checkpoint=8,
+            unseen_checkpoints=(0, 2, 6, 10, 12), episodes_per_checkpoint=1, max_episode_steps=150,
+            ppo=dict(n_steps=64, batch_size=32, n_epochs=2, learning_rate=2.5e-4, ent_coef=0.01),
+        ),
+        genetic=dict(n_offspring=6, n_ranks=4, crossover_step=9),
+        snippets=dict(n_pairs=100, min_length=10, max_length=30, progress_constraint=True),
+        reward=dict(epochs=1, batch_pairs=8),
+        policy=dict(updates=2, n_envs=1, n_models=1, eval_episodes=1, max_episode_steps=150,
+                    ppo=dict(n_steps=64, batch_size=32, n_epochs=1, learning_rate=2.5e-4, ent_coef=0.01)),
+        bc=dict(epochs=2),
+        drex=dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=1, max_episode_steps=150),
+    )
+
+
+def _small(task: Task) -> dict[str, Any]:
+    if task.domain == "mujoco":
+        return dict(
+            demos=dict(
+                n_envs=1, updates=120, checkpoint_every=5, bad_checkpoint=10, good_checkpoint=60,
+                unseen_checkpoints=(0, 5, 15, 20, 30, 40, 50, 70, 80, 90, 100, 110, 120),
+                episodes_per_checkpoint=2,
+                ppo=dict(n_steps=2048, batch_size=64, n_epochs=10),
+            ),
+            snippets=dict(n_pairs=3000, min_length=50, max_length=100),
+            reward=dict(epochs=3),
+            policy=dict(updates=100, n_envs=1, n_models=2, eval_episodes=5),
+            bc=dict(epochs=50),
+            drex=dict(rollouts_per_level=3),
+        )
+    return dict(
+        demos=dict(
+            n_envs=8, updates=200, checkpoint_every=10, bad_checkpoint=40, good_checkpoint=120,
+            unseen_checkpoints=(0, 20, 60, 80, 100, 140, 160, 200), episodes_per_checkpoint=1,
+            max_episode_steps=2000,
+            ppo=dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01),
+        ),
+        snippets=dict(n_pairs=2000, min_length=50, max_length=100, progress_constraint=True),
+        reward=dict(epochs=1, batch_pairs=16),
+        policy=dict(updates=100, n_envs=8, n_models=1, eval_episodes=3, max_episode_steps=2000,
+                    ppo=dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)),
+        drex=dict(rollouts_per_level=2, max_episode_steps=2000),
+    )
+
+
+def _paper(task: Task) -> dict[str, Any]:
+    """The paper's settings: OpenAI-baselines PPO defaults, checkpoints every 20 updates."""
+    if task.domain == "mujoco":
+        return dict(
+            demos=dict(),  # the dataclass defaults are the paper's MuJoCo settings
+            policy=dict(updates=480, n_models=5),
+        )
+    atari_ppo = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
+    return dict(
+        demos=dict(
+            n_envs=8, updates=1400, checkpoint_every=20, bad_checkpoint=400, good_checkpoint=1000,
+            unseen_checkpoints=(100, 200, 300, 500, 600, 700, 800, 900, 1100, 1200, 1300, 1400),
+            ppo=atari_ppo,
+        ),
+        snippets=dict(progress_constraint=True),
+        reward=dict(batch_pairs=16),
+        policy=dict(updates=3000, n_envs=8, n_models=5, ppo=atari_ppo),
+    )
+
+
+_PRESET_BUILDERS = {"smoke": _smoke, "small": _small, "paper": _paper}
+
+
+def preset(name: str, task_name: str) -> ExperimentConfig:
+    """The named preset resolved for a task's domain."""
+    if name not in _PRESET_BUILDERS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    task = get_task(task_name)
+    sections = _PRESET_BUILDERS[name](task)
+    return from_dict(ExperimentConfig, {"preset": name, "task": task_name, **sections}, "config", defaults=True)
+
+
+def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
+    """Apply ``section.field=value`` (or ``section.sub.field=value``) strings.
+
+    Values are parsed by the field's annotated type: int, float, bool
+    (true/false/1/0), str, ``None``/``none`` for optional fields, and
+    comma-separated tuples. Unknown names raise :class:`ConfigError`.
+    """
+    data = to_dict(config)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
+        path = key.strip().split(".")
+        cls: Any = ExperimentConfig
+        node = data
+        for depth, name in enumerate(path):
+            hints = typing.get_type_hints(cls)
+            if name not in hints:
+                known = ", ".join(f.name for f in dataclasses.fields(cls))
+                raise ConfigError(f"override {key!r}: {'.'.join(path[:depth]) or 'config'} has no field {name!r} (fields: {known})")
+            if depth == len(path) - 1:
+                node[name] = _parse_value(raw.strip(), hints[name], key)
+            else:
+                cls = hints[name]
+                if not dataclasses.is_dataclass(cls):
+                    raise ConfigError(f"override {key!r}: {name!r} is a value, not a section")
+                node = node[name]
+    return ExperimentConfig.from_dict(data)
+
+
+# ----------------------------------------------------------------------------
+# (De)serialisation: plain JSON-able dicts, tuples as lists.
+
+
+def to_dict(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [to_dict(v) for v in obj]
+    return obj
+
+
+def from_dict(cls: type, data: Any, where: str, *, defaults: bool = False) -> Any:
+    """Build dataclass ``cls`` from ``data``; unknown or mistyped keys raise ConfigError.
+
+    With ``defaults=True`` missing keys take the dataclass defaults (presets);
+    otherwise every field must be present (stored configs are complete).
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where} has unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {}
+    for name in names:
+        if name not in data:
+            if defaults:
+                hint = hints[name]
+                if dataclasses.is_dataclass(hint):
+                    kwargs[name] = from_dict(hint, {}, f"{where}.{name}", defaults=True)
+                continue
+            raise ConfigError(f"{where} is missing field {name!r}")
+        kwargs[name] = _coerce(data[name], hints[name], f"{where}.{name}", defaults)
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, hint: Any, where: str, defaults: bool) -> Any:
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, where, defaults=defaults)
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], where, defaults)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where} must be a list, got {value!r}")
+        return tuple(_coerce(v, args[0], where, defaults) for v in value)
+    if origin is typing.Literal:
+        if value not in args:
+            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where} must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where} must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where} must be a string, got {value!r}")
+        return value
+    return value
+
+
+def _parse_value(raw: str, hint: Any, key: str) -> Any:
+    """Parse an override string into a JSON-like value of the annotated type."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if raw.lower() in ("none", "null") and type(None) in args:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    try:
+        if origin is tuple:
+            return [_parse_value(part.strip(), args[0], key) for part in raw.split(",") if part.strip()]
+        if hint is bool:
+            lowered = raw.lower()
+            if lowered not in ("true", "false", "1", "0"):
+                raise ValueError(raw)
+            return lowered in ("true", "1")
+        if hint is int:
+            return int(raw)
+        if hint is float:
+            return float(raw)
+    except ValueError:
+        raise ConfigError(f"override {key}={raw!r}: expected a value of type {getattr(hint, '__name__', hint)}") from None
+    return raw

@@ -1,0 +1,28 @@
+"""User-facing errors: each names the bad input and the fix.
+
+The CLI turns a :class:`GenilError` into one line on stderr and exit status 2,
+never a traceback; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class GenilError(Exception):
+    """An error caused by user input (a file, a flag, a config value)."""
+
+
+class ConfigError(GenilError, ValueError):
+    """A configuration field is out of range or malformed."""
+
+
+class DataError(GenilError, ValueError):
+    """A demo file or trajectory is malformed, truncated or inconsistent."""
+
+
+def require(condition: bool, field: str, message: str) -> None:
+    """Raise :class:`ConfigError` naming ``field`` unless ``condition`` holds.
+
+    ``message`` says what the value must be, e.g. ``"must be >= 1, got 0"``.
+    """
+    if not condition:
+        raise ConfigError(f"{field} {message}")

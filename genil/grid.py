@@ -1,0 +1,125 @@
+"""The run grid: many (task, method, seed) runs, locally in parallel or on many machines.
+
+Locally, ``run_grid`` first makes each task's demo set (once, serially, so no
+two processes train the same demonstrator), then runs the cells in
+``jobs`` worker processes (forkserver; one torch thread each unless told
+otherwise). A failed cell does not stop the others; the failures are
+reported together at the end.
+
+Across machines, ``run_grid_distributed`` uses an Optuna study with a
+``GridSampler`` over the cells as a shared work queue on any RDB storage
+(SQLite file, PostgreSQL, MySQL) or journal file: every worker started with
+the same ``--storage`` and ``--study-name`` pulls cells until the grid is
+exhausted. The trial's value is the number of tidy rows the cell wrote; the
+results themselves go to the results directory (give every worker the same
+shared directory, or merge the per-worker tables afterwards).
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+
+from genil.demos import load_or_create_demos
+from genil.errors import GenilError
+from genil.methods import get_method
+from genil.progress import make_log
+from genil.runner import RunResult, RunSpec, execute
+from genil.tasks import get_task
+
+
+@dataclass(frozen=True)
+class GridOptions:
+    stage: str
+    results_dir: Path
+    cache_dir: Path
+    torch_threads: int = 1
+    command: str = ""
+    quiet: bool = False
+
+
+def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
+           overrides: Sequence[str] = (), variant: str = "default") -> list[RunSpec]:
+    """Every (task, method, seed) cell, validated before anything runs."""
+    for task in tasks:
+        get_task(task)
+    for method in methods:
+        get_method(method)
+    specs = [RunSpec(t, m, s, preset, tuple(overrides), variant) for t, m, s in itertools.product(tasks, methods, seeds)]
+    if not specs:
+        raise GenilError("the grid has no runs: give at least one task, one method and one seed")
+    return specs
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _execute(spec: RunSpec, options: GridOptions) -> RunResult:
+    return execute(spec, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
+                   command=options.command, quiet=options.quiet)
+
+
+def prepare_demos(specs: Sequence[RunSpec], options: GridOptions) -> None:
+    log = make_log(quiet=options.quiet)
+    seen = set()
+    for spec in specs:
+        config = spec.config()
+        key = (spec.task, repr(config.demos))
+        if key not in seen:
+            seen.add(key)
+            load_or_create_demos(config, options.cache_dir, log)
+
+
+def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> list[RunResult]:
+    """Run every cell; raise one GenilError listing the failed cells, after the rest finished."""
+    prepare_demos(specs, options)
+    results: list[RunResult] = []
+    failures: list[str] = []
+    if jobs <= 1:
+        for spec in specs:
+            try:
+                results.append(_execute(spec, options))
+            except GenilError as error:
+                failures.append(f"{spec.label()}: {error}")
+    else:
+        context = multiprocessing.get_context("forkserver")
+        with ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init, initargs=(options.torch_threads,)) as pool:
+            futures = {pool.submit(_execute, spec, options): spec for spec in specs}
+            for future in as_completed(futures):
+                try:
+                    results.append(future.result())
+                except GenilError as error:
+                    failures.append(f"{futures[future].label()}: {error}")
+    if failures:
+        raise GenilError(f"{len(failures)} of {len(specs)} runs failed:\n  " + "\n  ".join(failures))
+    return results
+
+
+def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage: str, study_name: str) -> int:
+    """Pull cells of the grid from a shared Optuna study until none is left; returns cells run here."""
+    import optuna
+
+    from genil.studies import open_study
+
+    cells = {spec.label(): spec for spec in specs}
+    sampler = optuna.samplers.GridSampler({"cell": sorted(cells)}, seed=0)
+    study = open_study(storage, study_name, sampler=sampler, direction="maximize")
+    prepare_demos(specs, options)
+    done = 0
+
+    def objective(trial: optuna.Trial) -> float:
+        nonlocal done
+        spec = cells[trial.suggest_categorical("cell", sorted(cells))]
+        result = _execute(spec, options)
+        done += 1
+        return float(len(result.rows))
+
+    study.optimize(objective, catch=(GenilError,))
+    return done

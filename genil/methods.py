@@ -1,0 +1,154 @@
+"""The Method interface, the method registry, and GenIL itself.
+
+Every method has the same ``fit(demos, task, config, rng, log) -> Learned``.
+Methods that learn from observation only (``observation_only = True``: GenIL,
+T-REX) are handed a :class:`~genil.data.StateOnlyDemos`, which holds the two
+demos' states and nothing else; the others (BC, D-REX) get
+:class:`~genil.data.Demonstrations` with actions. No method ever sees the
+unseen evaluation trajectories or the true rewards of the demos.
+
+A :class:`LearnedReward` goes through the extrapolation metrics and PPO; a
+:class:`LearnedPolicy` is evaluated directly. That is the whole evaluation
+path; there is no per-method glue.
+
+The registry maps names to ``module:Class`` strings resolved on first use, so
+``genil`` never imports ``baselines``. A new method is one file with a class
+like :class:`GenIL` plus one line in :data:`REGISTRY`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Protocol
+
+import numpy as np
+import torch
+
+from genil.cloning import ClonedPolicy
+from genil.config import ExperimentConfig
+from genil.data import Demonstrations, StateOnlyDemos
+from genil.errors import DataError, GenilError
+from genil.genetic import breed, initial_ranked_set
+from genil.progress import Log
+from genil.ranking import RankedSet, sample_snippet_pairs
+from genil.reward import RewardModel, train_reward
+from genil.tasks import Task
+
+
+@dataclass
+class LearnedReward:
+    """A learned reward ``model`` (per-state reward, ensemble-averaged) and how it was made."""
+
+    model: RewardModel
+    report: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, directory: Path) -> None:
+        self.model.save(Path(directory) / "reward.pt")
+
+
+@dataclass
+class LearnedPolicy:
+    """A policy learned directly from the demos (BC): ``policy.act(obs)``."""
+
+    policy: ClonedPolicy
+    report: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, directory: Path) -> None:
+        from genil.store import atomic_write
+
+        atomic_write(Path(directory) / "policy.pt", lambda tmp: torch.save(self.policy, tmp))
+
+
+Learned = LearnedReward | LearnedPolicy
+
+
+def load_learned(directory: Path, report: dict[str, Any]) -> Learned | None:
+    """What a finished fit saved in ``directory``, or None when nothing (valid) is there."""
+    directory = Path(directory)
+    if (directory / "reward.pt").is_file():
+        try:
+            return LearnedReward(RewardModel.load(directory / "reward.pt"), report)
+        except DataError:
+            return None
+    if (directory / "policy.pt").is_file():
+        try:
+            return LearnedPolicy(torch.load(directory / "policy.pt", weights_only=False), report)
+        except Exception:  # noqa: BLE001 - any unreadable cache entry is recomputed
+            return None
+    return None
+
+
+class Method(Protocol):
+    """What every method implements."""
+
+    name: ClassVar[str]
+    observation_only: ClassVar[bool]
+    sections: ClassVar[tuple[str, ...]]  # config sections that change its result (the run's cache key)
+
+    def fit(
+        self,
+        demos: StateOnlyDemos | Demonstrations,
+        task: Task,
+        config: ExperimentConfig,
+        rng: np.random.Generator,
+        log: Log,
+    ) -> Learned: ...
+
+
+def learn_reward(
+    ranked: RankedSet,
+    task: Task,
+    config: ExperimentConfig,
+    rng: np.random.Generator,
+    log: Log,
+    report: dict[str, Any] | None = None,
+) -> LearnedReward:
+    """Ranked set -> snippet pairs -> T-REX loss: the reward learner every reward method shares."""
+    pairs = sample_snippet_pairs(ranked, config.snippets, rng)
+    log(f"{task.name}: {len(pairs)} snippet pairs from {len(ranked.trajectories)} ranked trajectories")
+    model, training = train_reward(
+        ranked, pairs, task.reward_net, ranked.pool.shape[1:], task.frame_mask(), config.reward, rng, log
+    )
+    report = dict(report or {})
+    report["ranked_trajectories"] = [
+        {"origin": t.origin, "length": len(t), "mean_rank": t.mean_rank} for t in ranked.trajectories
+    ]
+    report["training"] = dataclasses.asdict(training)
+    report["n_pairs"] = len(pairs)
+    return LearnedReward(model, report)
+
+
+class GenIL:
+    """GenIL: the two demos bred into K ranked offspring by the GA, then the T-REX loss."""
+
+    name = "genil"
+    observation_only = True
+    sections = ("genetic", "snippets", "reward")
+
+    def fit(self, demos: StateOnlyDemos, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
+        ranked, genetic_log = breed(initial_ranked_set(demos.bad, demos.good, config.genetic), config.genetic, rng)
+        log(f"{task.name}: GA accepted {len(ranked.trajectories) - 2} offspring in {genetic_log.attempts} attempts")
+        return learn_reward(ranked, task, config, rng, log, {"genetic": dataclasses.asdict(genetic_log)})
+
+
+REGISTRY: dict[str, str] = {
+    "genil": "genil.methods:GenIL",
+    "trex": "baselines.trex:TREX",
+    "drex": "baselines.drex:DREX",
+    "bc": "baselines.bc:BC",
+}
+
+
+def get_method(name: str) -> Method:
+    """Instantiate a registered method; unknown names get the list (and a close match)."""
+    if name not in REGISTRY:
+        import difflib
+
+        close = difflib.get_close_matches(name, REGISTRY, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise GenilError(f"unknown method {name!r}{hint}; choose one of: {', '.join(REGISTRY)}")
+    module_name, class_name = REGISTRY[name].split(":")
+    return getattr(importlib.import_module(module_name), class_name)()

@@ -1,0 +1,311 @@
+"""One run = (task, method, seed, preset[, overrides]) through fit, extrapolation and policy stages.
+
+Each run has a directory in the cache, keyed by the config sections the
+method reads, the demo set and the seed::
+
+    <cache>/runs/<preset>/<task>/<method>/seed<seed>-<key>/
+        config.json  command.txt  environment.json  log.txt
+        fit.json + reward.pt | policy.pt         (the learned result)
+        extrapolation.json                       (metrics + per-trajectory points)
+        policy_<k>.json                          (PPO model k on the learned reward)
+
+Every file is written atomically and each stage's file is written last, so a
+killed run resumes at the first missing piece and a finished one is skipped.
+Rows then go to the tidy tables in the results directory (see
+:mod:`genil.results`).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from genil.config import ExperimentConfig, preset, to_dict, with_overrides
+from genil.data import DemoSet
+from genil.demos import demos_key, load_or_create_demos
+from genil.errors import GenilError
+from genil.methods import Learned, LearnedPolicy, LearnedReward, get_method, load_learned
+from genil.metrics import extrapolation_metrics, normalise_returns
+from genil.progress import Log, make_log
+from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.rl import evaluate, ppo_act, train_policy
+from genil.seeding import derive_seed, make_rng
+from genil.store import content_hash, write_json, write_text
+from genil.tasks import get_task
+
+STAGES = ("extrapolation", "policy", "all")
+RUN_CODE_VERSION = 1
+PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "numpy", "optuna", "pandas", "scipy")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What identifies one run. ``overrides`` are ``section.field=value`` strings."""
+
+    task: str
+    method: str
+    seed: int
+    preset: str
+    overrides: tuple[str, ...] = ()
+    variant: str = "default"
+
+    def config(self) -> ExperimentConfig:
+        return with_overrides(preset(self.preset, self.task), self.overrides)
+
+    def label(self) -> str:
+        extra = "" if self.variant == "default" else f" [{self.variant}]"
+        return f"{self.task}/{self.method}/seed{self.seed}/{self.preset}{extra}"
+
+
+@dataclass
+class RunResult:
+    spec: RunSpec
+    directory: Path
+    rows: pd.DataFrame
+    points: pd.DataFrame
+    cached_stages: list[str] = field(default_factory=list)
+
+
+def code_version() -> str:
+    """The git commit of this checkout (``+dirty`` with local changes), else the package version."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        try:
+            return metadata.version("genil-bench")
+        except metadata.PackageNotFoundError:
+            return "unknown"
+
+
+def environment_info() -> dict[str, Any]:
+    import torch
+
+    versions = {}
+    for package in PACKAGES:
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return {
+        "python": sys.version,
+        "platform": platform.platform(),
+        "torch_threads": torch.get_num_threads(),
+        "packages": versions,
+        "code_version": code_version(),
+    }
+
+
+def run_key(spec: RunSpec, config: ExperimentConfig) -> str:
+    method = get_method(spec.method)
+    task = get_task(spec.task)
+    return content_hash(
+        {
+            "task": spec.task,
+            "method": spec.method,
+            "seed": spec.seed,
+            "demos": demos_key(task, config.demos),
+            "sections": {name: to_dict(config.section(name)) for name in method.sections},
+            "policy": to_dict(config.policy),
+            "code": RUN_CODE_VERSION,
+        }
+    )
+
+
+def run_directory(cache_dir: Path, spec: RunSpec, key: str) -> Path:
+    return Path(cache_dir) / "runs" / spec.preset / spec.task / spec.method / f"seed{spec.seed}-{key}"
+
+
+def _read_json(path: Path) -> Any | None:
+    """A stage file, or None when it is absent or unreadable (then the stage reruns)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def fit_or_load(spec: RunSpec, config: ExperimentConfig, demo_set: DemoSet, directory: Path, log: Log) -> tuple[Learned, bool]:
+    report = _read_json(directory / "fit.json")
+    if report is not None:
+        learned = load_learned(directory, report)
+        if learned is not None:
+            return learned, True
+    method = get_method(spec.method)
+    task = get_task(spec.task)
+    demos = demo_set.observations_only() if method.observation_only else demo_set.training_view()
+    started = time.perf_counter()
+    learned = method.fit(demos, task, config, make_rng("fit", spec.task, spec.method, spec.seed), log)
+    learned.report["seconds"] = round(time.perf_counter() - started, 2)
+    learned.save(directory)
+    write_json(directory / "fit.json", learned.report)
+    return learned, False
+
+
+def extrapolation_stage(spec: RunSpec, learned: Learned, demo_set: DemoSet, directory: Path) -> dict | None:
+    """Learned vs true return on the demos and the unseen trajectories (reward methods only)."""
+    if not isinstance(learned, LearnedReward):
+        return None
+    cached = _read_json(directory / "extrapolation.json")
+    if cached is not None:
+        return cached
+    roles = [("bad", demo_set.bad), ("good", demo_set.good)] + [("unseen", i) for i in demo_set.unseen]
+    per_step = [learned.model.per_step_rewards(demo_set.trajectories[i].observations) for _, i in roles]
+    trajectories = [demo_set.trajectories[i] for _, i in roles]
+    true = np.array([t.episode_return for t in trajectories])
+    predicted = np.array([r.sum() for r in per_step])
+    lengths = np.array([len(t) for t in trajectories])
+    unseen = np.array([role == "unseen" for role, _ in roles])
+    common = int(lengths[unseen].min())
+    metrics = extrapolation_metrics(
+        true[unseen],
+        predicted[unseen],
+        lengths[unseen],
+        true_common=np.array([t.rewards[:common].sum() for t, u in zip(trajectories, unseen) if u]),
+        predicted_common=np.array([r[:common].sum() for r, u in zip(per_step, unseen) if u]),
+        reference_true=true,
+        reference_predicted=predicted,
+    )
+    true_norm, predicted_norm = normalise_returns(true, predicted)
+    points = [
+        {
+            "role": role, "checkpoint": t.checkpoint, "episode": t.episode, "length": int(n),
+            "true_return": float(tr), "predicted_return": float(pr), "true_norm": float(tn), "predicted_norm": float(pn),
+        }
+        for (role, _), t, n, tr, pr, tn, pn in zip(roles, trajectories, lengths, true, predicted, true_norm, predicted_norm)
+    ]
+    result = {"metrics": {k: float(v) for k, v in metrics.items()}, "common_length": common, "points": points}
+    write_json(directory / "extrapolation.json", result)
+    return result
+
+
+def policy_stage(spec: RunSpec, config: ExperimentConfig, learned: Learned, directory: Path, log: Log) -> list[dict]:
+    """True-return evaluation of PPO on the learned reward (``n_models`` models), or of the BC policy."""
+    task = get_task(spec.task)
+    n_models = 1 if isinstance(learned, LearnedPolicy) else config.policy.n_models
+    deterministic = task.domain == "mujoco"
+    results = []
+    for trial in range(n_models):
+        path = directory / f"policy_{trial}.json"
+        cached = _read_json(path)
+        if cached is not None:
+            results.append(cached)
+            continue
+        started = time.perf_counter()
+        if isinstance(learned, LearnedPolicy):
+            act = learned.policy.act
+        else:
+            seed = derive_seed("ppo", spec.task, spec.method, spec.seed, trial)
+            reward_model = learned.model
+            model = train_policy(task, config.policy, seed, log, reward_fn=reward_model.per_step_rewards)
+            act = ppo_act(model, deterministic)
+        evaluation = evaluate(
+            task,
+            act,
+            config.policy.eval_episodes,
+            derive_seed("evaluate", spec.task, spec.seed, trial),
+            config.policy.max_episode_steps,
+        )
+        record = {
+            "trial": trial,
+            "returns": evaluation.returns.tolist(),
+            "lengths": evaluation.lengths.tolist(),
+            "seconds": round(time.perf_counter() - started, 2),
+        }
+        write_json(path, record)
+        log(f"{spec.label()}: model {trial}: true return {np.mean(evaluation.returns):.1f} ± {np.std(evaluation.returns):.1f}")
+        results.append(record)
+    return results
+
+
+def tidy_rows(spec: RunSpec, key: str, version: str, demo_set: DemoSet, extrapolation: dict | None, policies: list[dict]) -> pd.DataFrame:
+    rows = []
+    base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant, "seed": spec.seed,
+            "config_hash": key, "code_version": version}
+    if extrapolation is not None:
+        for metric, value in extrapolation["metrics"].items():
+            rows.append({**base, "trial": 0, "stage": "extrapolation", "metric": metric, "value": float(value)})
+    bad = demo_set.trajectories[demo_set.bad].episode_return
+    good = demo_set.trajectories[demo_set.good].episode_return
+    for record in policies:
+        returns = np.asarray(record["returns"])
+        values = {
+            "return_mean": returns.mean(),
+            "return_std": returns.std(),
+            "normalized_score": (returns.mean() - bad) / (good - bad) if good != bad else np.nan,
+            "episode_length_mean": float(np.mean(record["lengths"])),
+        }
+        for metric, value in values.items():
+            rows.append({**base, "trial": record["trial"], "stage": "policy", "metric": metric, "value": float(value)})
+    return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
+
+
+def point_rows(spec: RunSpec, key: str, extrapolation: dict | None) -> pd.DataFrame:
+    if extrapolation is None:
+        return pd.DataFrame(columns=list(POINT_COLUMNS))
+    base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
+            "seed": spec.seed, "config_hash": key}
+    return pd.DataFrame([{**base, **p} for p in extrapolation["points"]], columns=list(POINT_COLUMNS))
+
+
+def execute(
+    spec: RunSpec,
+    stage: str,
+    *,
+    results_dir: Path,
+    cache_dir: Path,
+    command: str = "",
+    quiet: bool = False,
+) -> RunResult:
+    """Run (or resume, or skip) one run's stages and upsert its rows into the tidy tables."""
+    if stage not in STAGES:
+        raise GenilError(f"unknown stage {stage!r}; choose one of: {', '.join(STAGES)}")
+    config = spec.config()
+    key = run_key(spec, config)
+    directory = run_directory(cache_dir, spec, key)
+    directory.mkdir(parents=True, exist_ok=True)
+    log = make_log(directory / "log.txt", quiet=quiet)
+    version = code_version()
+    write_json(directory / "config.json", {"spec": to_dict(spec), "config": config.to_dict(), "key": key})
+    write_json(directory / "environment.json", environment_info())
+    if command:
+        write_text(directory / "command.txt", command + "\n")
+    log(f"{spec.label()}: stage {stage}, run directory {directory}")
+
+    demo_set, _ = load_or_create_demos(config, cache_dir, log)
+    learned, fit_cached = fit_or_load(spec, config, demo_set, directory, log)
+    cached = ["fit"] if fit_cached else []
+    extrapolation = None
+    if stage in ("extrapolation", "all"):
+        cached += ["extrapolation"] if (directory / "extrapolation.json").is_file() else []
+        extrapolation = extrapolation_stage(spec, learned, demo_set, directory)
+        if extrapolation is not None:
+            m = extrapolation["metrics"]
+            log(f"{spec.label()}: unseen spearman {m['spearman']:.3f}, kendall {m['kendall']:.3f}, "
+                f"length-controlled {m['partial_spearman_length']:.3f}")
+    policies: list[dict] = []
+    if stage in ("policy", "all"):
+        policies = policy_stage(spec, config, learned, directory, log)
+
+    rows = tidy_rows(spec, key, version, demo_set, extrapolation, policies)
+    points = point_rows(spec, key, extrapolation)
+    if not rows.empty:
+        upsert(table_path(results_dir, spec.preset), rows, RUN_KEY, RUN_COLUMNS)
+    if not points.empty:
+        upsert(table_path(results_dir, spec.preset, POINTS_FILE), points, POINT_KEY, POINT_COLUMNS)
+    return RunResult(spec, directory, rows, points, cached)
