@@ -28,7 +28,8 @@ from genil.demos import load_or_create_demos
 from genil.errors import GenilError
 from genil.methods import get_method
 from genil.progress import make_log
-from genil.runner import RunResult, RunSpec, execute
+from genil.runner import STAGES, RunResult, RunSpec, execute
+from genil.store import check_writable
 from genil.tasks import get_task
 
 
@@ -41,6 +42,10 @@ class GridOptions:
     command: str = ""
     quiet: bool = False
 
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise GenilError(f"unknown stage {self.stage!r}; choose one of: {', '.join(STAGES)}")
+
 
 def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
            overrides: Sequence[str] = (), variant: str = "default") -> list[RunSpec]:
@@ -52,6 +57,8 @@ def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], p
     specs = [RunSpec(t, m, s, preset, tuple(overrides), variant) for t, m, s in itertools.product(tasks, methods, seeds)]
     if not specs:
         raise GenilError("the grid has no runs: give at least one task, one method and one seed")
+    for task in tasks:  # presets and overrides are checked here, not hours into the grid
+        RunSpec(task, methods[0], seeds[0], preset, tuple(overrides)).config()
     return specs
 
 
@@ -79,9 +86,14 @@ def prepare_demos(specs: Sequence[RunSpec], options: GridOptions) -> None:
 
 def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> list[RunResult]:
     """Run every cell; raise one GenilError listing the failed cells, after the rest finished."""
-    prepare_demos(specs, options)
+    check_writable(options.results_dir, "results directory")
+    check_writable(options.cache_dir, "cache directory")
+    if jobs > 1:
+        prepare_demos(specs, options)
     results: list[RunResult] = []
     failures: list[str] = []
+    if len(specs) == 1:
+        return [_execute(specs[0], options)]
     if jobs <= 1:
         for spec in specs:
             try:
@@ -111,6 +123,7 @@ def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage
     cells = {spec.label(): spec for spec in specs}
     sampler = optuna.samplers.GridSampler({"cell": sorted(cells)}, seed=0)
     study = open_study(storage, study_name, sampler=sampler, direction="maximize")
+    check_writable(options.results_dir, "results directory")
     prepare_demos(specs, options)
     done = 0
 

@@ -75,7 +75,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         if self.control_cost_weight:
             actions = np.asarray(self._actions, dtype=np.float64).reshape(self.num_envs, -1)
             reward = reward - self.control_cost_weight * np.square(actions).sum(axis=1)
-        for info, value in zip(infos, true_reward):
+        for info, value in zip(infos, true_reward, strict=False):
             info["true_reward"] = float(value)
         if self.normalize:
             self.discounted_return = self.discounted_return * self.gamma + reward

@@ -176,8 +176,8 @@ def extrapolation_stage(spec: RunSpec, learned: Learned, demo_set: DemoSet, dire
         true[unseen],
         predicted[unseen],
         lengths[unseen],
-        true_common=np.array([t.rewards[:common].sum() for t, u in zip(trajectories, unseen) if u]),
-        predicted_common=np.array([r[:common].sum() for r, u in zip(per_step, unseen) if u]),
+        true_common=np.array([t.rewards[:common].sum() for t, u in zip(trajectories, unseen, strict=False) if u]),
+        predicted_common=np.array([r[:common].sum() for r, u in zip(per_step, unseen, strict=False) if u]),
         reference_true=true,
         reference_predicted=predicted,
     )
@@ -187,7 +187,7 @@ def extrapolation_stage(spec: RunSpec, learned: Learned, demo_set: DemoSet, dire
             "role": role, "checkpoint": t.checkpoint, "episode": t.episode, "length": int(n),
             "true_return": float(tr), "predicted_return": float(pr), "true_norm": float(tn), "predicted_norm": float(pn),
         }
-        for (role, _), t, n, tr, pr, tn, pn in zip(roles, trajectories, lengths, true, predicted, true_norm, predicted_norm)
+        for (role, _), t, n, tr, pr, tn, pn in zip(roles, trajectories, lengths, true, predicted, true_norm, predicted_norm, strict=False)
     ]
     result = {"metrics": {k: float(v) for k, v in metrics.items()}, "common_length": common, "points": points}
     write_json(directory / "extrapolation.json", result)
@@ -238,7 +238,7 @@ def tidy_rows(spec: RunSpec, key: str, version: str, demo_set: DemoSet, extrapol
     base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant, "seed": spec.seed,
             "config_hash": key, "code_version": version}
     if extrapolation is not None:
-        for metric, value in extrapolation["metrics"].items():
+        for metric, value in sorted(extrapolation["metrics"].items()):
             rows.append({**base, "trial": 0, "stage": "extrapolation", "metric": metric, "value": float(value)})
     bad = demo_set.trajectories[demo_set.bad].episode_return
     good = demo_set.trajectories[demo_set.good].episode_return

@@ -78,3 +78,14 @@ def locked(path: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def check_writable(directory: Path, what: str) -> None:
+    """Fail fast, before any compute, when ``directory`` cannot take new files."""
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".write-check-"):
+            pass
+    except OSError as error:
+        raise GenilError(f"{what} {directory} is not writable ({error.strerror}); pass a writable directory") from None

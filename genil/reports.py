@@ -1,0 +1,322 @@
+"""Leaderboard and two-method comparison reports: Markdown (and CSV) views of the tidy tables.
+
+Nothing here is typed in by hand: every number comes from
+``results/<preset>/runs.parquet`` (see :mod:`genil.results`), and every file
+is regenerated whole, atomically. Only the ``"default"`` variant (the
+preset's own config) is ranked; ablation variants are listed, not mixed in.
+
+Statistical units:
+
+* **Leaderboard.** A run is one evaluated policy: (seed, PPO model) for
+  reward methods, one per seed for BC. Scores are demonstrator-normalised
+  true returns, ``(R - R_bad) / (R_good - R_bad)``. Per task: interquartile
+  mean over runs with a percentile bootstrap CI (for one task the stratified
+  bootstrap is the ordinary one); across tasks: the stratified bootstrap of
+  the IQM (runs resampled within each task), as in rliable.
+* **Comparison.** A *seed* is the unit (one reward-learning run; its score is
+  the mean over its PPO models), because models trained on one learned
+  reward are not independent. So ``n`` counts seeds, and the verdict's
+  "not enough seeds" means exactly that.
+
+Bootstraps are seeded from ``(seed, preset, task, method)`` with
+:func:`genil.seeding.make_rng`, so adding a method or task leaves the other
+intervals unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.errors import DataError
+from genil.methods import REGISTRY
+from genil.results import RUNS_FILE, describe_available, load_runs, table_path
+from genil.seeding import make_rng
+from genil.stats import AGGREGATE, bootstrap_ci, compare_by_task, iqm, stratified_bootstrap_ci
+from genil.store import write_text
+from genil.tasks import TASKS
+
+SCORE = "normalized_score"
+CORRELATIONS = ("spearman", "kendall", "partial_spearman_length")
+"""Extrapolation metrics shown beside the policy scores (mean over seeds)."""
+N_RESAMPLES = 2000
+CONFIDENCE = 0.95
+LEADERBOARD_FILE = "LEADERBOARD.md"
+PRESET_ORDER = ("smoke", "small", "paper")
+MISSING = "—"
+
+
+# ----------------------------------------------------------------------------
+# Shared by every view (reports here, paper_figures/*): order, select, describe.
+
+
+def _ordered(names: Iterable[str], order: Sequence[str]) -> list[str]:
+    """``names`` in ``order`` first, then the rest alphabetically."""
+    unique = set(names)
+    return [n for n in order if n in unique] + sorted(unique - set(order))
+
+
+def order_tasks(names: Iterable[str]) -> list[str]:
+    """Tasks in the registry's order (MuJoCo first, as in the paper's Table 1)."""
+    return _ordered(names, list(TASKS))
+
+
+def order_methods(names: Iterable[str]) -> list[str]:
+    """Methods in the registry's order: genil, trex, drex, bc, then any others."""
+    return _ordered(names, list(REGISTRY))
+
+
+def select(table: pd.DataFrame, *, what: str, tasks: Sequence[str] | None = None,
+           methods: Sequence[str] | None = None) -> pd.DataFrame:
+    """Rows of ``table`` for the requested tasks and methods (``None``: all present).
+
+    Raises :class:`DataError` listing what exists (``task: methods; ...``) when
+    nothing is left, a requested task or method has no rows, or (both given)
+    a requested (task, method) pair has none. ``what`` names the rows in the
+    message, e.g. ``"policy results ('return_mean') of preset 'smoke'"``.
+    """
+    rows = table
+    if tasks:
+        rows = rows[rows["task"].isin(tasks)]
+    if methods:
+        rows = rows[rows["method"].isin(methods)]
+    present = set(zip(rows["task"], rows["method"], strict=True))
+    if tasks and methods:
+        missing = [f"{t}/{m}" for t in tasks for m in methods if (t, m) not in present]
+    else:
+        missing = [t for t in tasks or () if t not in set(rows["task"])]
+        missing += [m for m in methods or () if m not in set(rows["method"])]
+    if missing or rows.empty:
+        lacking = f" for {', '.join(missing)}" if missing else ""
+        raise DataError(f"no {what}{lacking}; available: {describe_available(table)}")
+    return rows.reset_index(drop=True)
+
+
+def load_metric(results_dir: Path, preset: str, metric: str, *, tasks: Sequence[str] | None = None,
+                methods: Sequence[str] | None = None, variant: str | None = "default") -> pd.DataFrame:
+    """The tidy rows of one ``metric`` of a preset, filtered with :func:`select`."""
+    runs = load_runs(results_dir, preset, variant=variant)
+    rows = runs[runs["metric"] == metric]
+    if rows.empty:
+        metrics = sorted(runs["metric"].unique())
+        raise DataError(
+            f"no {metric!r} rows for preset {preset!r} in {table_path(results_dir, preset)} "
+            f"(metrics present: {metrics or 'none'}); policy metrics need `--stage policy` or `--stage all`"
+        )
+    return select(rows, what=f"{metric!r} results of preset {preset!r}", tasks=tasks, methods=methods)
+
+
+def seed_means(rows: pd.DataFrame) -> pd.DataFrame:
+    """Mean ``value`` over trials (PPO models) per (task, method, seed): one row per seed."""
+    return rows.groupby(["task", "method", "seed"], as_index=False)["value"].mean()
+
+
+def mean_correlations(runs: pd.DataFrame) -> pd.DataFrame:
+    """Extrapolation correlations, mean over seeds (NaN seeds skipped); index (task, method), columns CORRELATIONS."""
+    rows = runs[(runs["stage"] == "extrapolation") & runs["metric"].isin(CORRELATIONS)]
+    means = rows.pivot_table(index=["task", "method"], columns="metric", values="value", aggfunc="mean")
+    return means.reindex(columns=list(CORRELATIONS))
+
+
+def _join(values: Iterable[object]) -> str:
+    return ", ".join(str(v) for v in sorted(set(values))) or MISSING
+
+
+def provenance(rows: pd.DataFrame) -> str:
+    """One line: seeds, number of runs (task × method × seed) and code version(s) of ``rows``."""
+    n_runs = len(rows[["task", "method", "seed"]].drop_duplicates())
+    return f"seeds {_join(rows['seed'].astype(int))}; {n_runs} runs (task × method × seed); code {_join(rows['code_version'])}"
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    """A number for a table; NaN (nothing to show) becomes an em dash."""
+    return MISSING if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]], align: str | None = None) -> str:
+    """A GitHub Markdown table; ``align`` has one of ``l``/``r`` per column (default: first left, rest right)."""
+    align = align or "l" + "r" * (len(header) - 1)
+    rule = ["---" if a == "l" else "---:" for a in align]
+    lines = [header, rule, *rows]
+    return "\n".join("| " + " | ".join(cells) + " |" for cells in lines) + "\n"
+
+
+# ----------------------------------------------------------------------------
+# Leaderboard.
+
+
+def _ci(low: float, high: float, digits: int = 3) -> str:
+    return f"[{fmt(low, digits)}, {fmt(high, digits)}]" if np.isfinite(low) else f"{MISSING} (< 2 runs)"
+
+
+def _presets(results_dir: Path, preset: str) -> list[str]:
+    found = [p.parent.name for p in Path(results_dir).glob(f"*/{RUNS_FILE}")]
+    return _ordered({*found, preset}, PRESET_ORDER)
+
+
+def _task_section(task: str, scores: pd.DataFrame, runs: pd.DataFrame, correlations: pd.DataFrame,
+                  preset: str, seed: int) -> str:
+    """One task's ranking: IQM of the normalised score with a bootstrap CI, and the extrapolation correlations."""
+    methods = order_methods(runs.loc[runs["task"] == task, "method"])
+    entries = []
+    for method in methods:
+        x = scores.loc[(scores["task"] == task) & (scores["method"] == method), "value"].to_numpy(np.float64)
+        ret = runs.loc[(runs["task"] == task) & (runs["method"] == method) & (runs["metric"] == "return_mean"), "value"]
+        estimate = float(iqm(x)) if x.size else np.nan
+        low, high = bootstrap_ci(x, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
+                                 seed=make_rng("leaderboard", seed, preset, task, method)) if x.size else (np.nan, np.nan)
+        corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
+        cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in CORRELATIONS]
+        seeds = runs.loc[(runs["task"] == task) & (runs["method"] == method), "seed"]
+        entries.append((estimate, method, [fmt(estimate, 3), _ci(low, high) if x.size else MISSING, str(x.size),
+                                           _join(seeds.astype(int)), fmt(float(ret.mean())), *cells]))
+    ranked = sorted(entries, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
+    rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
+    header = ["rank", "method", "IQM score", "95% CI", "policies", "seeds", "mean return",
+              "Spearman", "Kendall", "partial Spearman (length)"]
+    return f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
+
+
+def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int) -> str:
+    """Across tasks: IQM of all normalised scores, stratified bootstrap over tasks; only methods on every task."""
+    tasks = order_tasks(scores["task"])
+    entries, incomplete = [], []
+    for method in order_methods(scores["method"]):
+        mine = scores[scores["method"] == method]
+        have = set(mine["task"])
+        if have != set(tasks):
+            incomplete.append(f"`{method}` ({len(have)} of {len(tasks)} tasks)")
+            continue
+        by_task = {t: mine.loc[mine["task"] == t, "value"].to_numpy(np.float64) for t in tasks}
+        estimate, low, high = stratified_bootstrap_ci(by_task, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
+                                                      seed=make_rng("leaderboard", seed, preset, AGGREGATE, method))
+        entries.append((estimate, method, low, high, len(mine)))
+    entries.sort(key=lambda e: -e[0])
+    rows = [[str(i + 1), f"`{m}`", fmt(e, 3), _ci(lo, hi), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
+    text = f"### Aggregate across tasks ({', '.join(tasks)})\n\n"
+    text += markdown_table(["rank", "method", "IQM score", "95% CI", "policies"], rows, "rlrrr") if rows else "No method has scores on every task.\n"
+    if incomplete:
+        text += f"\nNot aggregated (scores missing on some tasks): {', '.join(incomplete)}.\n"
+    return text
+
+
+def _preset_section(results_dir: Path, preset: str, seed: int) -> str:
+    table = load_runs(results_dir, preset, variant=None)
+    runs = table[table["variant"] == "default"]
+    variants = sorted(set(table["variant"]) - {"default"})
+    lines = [f"## Preset `{preset}`", ""]
+    if runs.empty:
+        return "\n".join(lines + [f"No default-variant runs (variants present: {_join(variants)}).", ""])
+    scores = runs[(runs["stage"] == "policy") & (runs["metric"] == SCORE)]
+    lines += [
+        f"- made from: `{table_path(results_dir, preset)}`",
+        f"- {provenance(runs)}; {len(scores)} evaluated policies",
+    ]
+    if variants:
+        lines.append(f"- ablation variants in the table, not ranked here: {', '.join(f'`{v}`' for v in variants)}")
+    lines.append("")
+    if not scores.empty:
+        lines.append(_aggregate_section(scores, preset, seed))
+    else:
+        lines += ["No policy scores yet (run the policy stage); methods below are unranked.", ""]
+    correlations = mean_correlations(runs)
+    for task in order_tasks(runs["task"]):
+        lines.append(_task_section(task, scores, runs, correlations, preset, seed))
+    return "\n".join(lines)
+
+
+def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0) -> str:
+    """Regenerate ``results_dir/LEADERBOARD.md``, one section per preset present; returns its text.
+
+    ``preset`` must have results (else :class:`DataError`); the other presets
+    found under ``results_dir`` are regenerated beside it so that one run of
+    the command never drops another preset's section. ``seed`` seeds every
+    bootstrap.
+    """
+    load_runs(results_dir, preset, variant=None)  # the requested preset must exist
+    header = [
+        "# genil-bench leaderboard",
+        "",
+        f"Regenerated by `python -m genil leaderboard --preset {preset} --results-dir {results_dir} "
+        f"--bootstrap-seed {seed}` from the tidy tables; do not edit by hand.",
+        "",
+        "- **score**: demonstrator-normalised true return `(R - R_bad) / (R_good - R_bad)` "
+        "(0 = the bad demo, 1 = the good demo) of each evaluated policy (seed × PPO model; BC: one per seed).",
+        f"- **IQM score**: interquartile mean over the policies; **95% CI**: percentile bootstrap "
+        f"({N_RESAMPLES} resamples, seed {seed}), stratified by task for the aggregate.",
+        "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over seeds; "
+        "**partial Spearman (length)** controls for episode length. "
+        f"{MISSING} for BC, which learns no reward.",
+        "",
+    ]
+    text = "\n".join(header) + "\n" + "\n".join(_preset_section(results_dir, p, seed) for p in _presets(results_dir, preset))
+    write_text(Path(results_dir) / LEADERBOARD_FILE, text)
+    return text
+
+
+# ----------------------------------------------------------------------------
+# Two-method comparison.
+
+
+def comparison_paths(results_dir: Path, preset: str, a: str, b: str, metric: str = SCORE) -> tuple[Path, Path]:
+    """``compare_<a>_vs_<b>[_<metric>].md`` and ``.csv`` under ``results_dir/<preset>/``."""
+    suffix = "" if metric == SCORE else f"_{metric}"
+    stem = table_path(results_dir, preset, f"compare_{a}_vs_{b}{suffix}")
+    return stem.with_suffix(".md"), stem.with_suffix(".csv")
+
+
+def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: str = SCORE, seed: int = 0) -> str:
+    """Compare methods ``a`` and ``b`` on ``metric`` per task and across tasks; returns the Markdown.
+
+    Writes the Markdown report and the numbers as a CSV (one row per task plus
+    the ``aggregate`` row; columns of :func:`genil.stats.compare_by_task` plus
+    preset, metric, bootstrap seed). Tasks where only one of the two methods
+    has runs are skipped and named in the report; none in common, or a method
+    without any rows, is a :class:`DataError` listing what exists.
+    """
+    rows = load_metric(results_dir, preset, metric, methods=[a, b])
+    per_method = {m: set(rows.loc[rows["method"] == m, "task"]) for m in (a, b)}
+    common = order_tasks(per_method[a] & per_method[b])
+    if not common:
+        raise DataError(f"{a!r} and {b!r} have no task in common for {metric!r} in preset {preset!r}; "
+                        f"available: {describe_available(rows)}")
+    skipped = order_tasks((per_method[a] | per_method[b]) - set(common))
+    chosen = rows[rows["task"].isin(common)]
+    result = compare_by_task(seed_means(chosen), a=a, b=b, seed=seed, n_resamples=N_RESAMPLES, confidence=CONFIDENCE)
+    result.insert(0, "preset", preset)
+    result.insert(1, "metric", metric)
+    result["bootstrap_seed"] = seed
+
+    def line(r) -> list[str]:  # r: one itertuples() row of the comparison
+        return [f"`{r.task}`", str(int(r.n_a)), str(int(r.n_b)), fmt(r.mean_a, 3), fmt(r.mean_b, 3),
+                fmt(r.mean_diff, 3), _ci(r.diff_ci_low, r.diff_ci_high), fmt(r.welch_p, 3), fmt(r.mannwhitney_p, 3), fmt(r.p_holm, 3),
+                fmt(r.cohens_d), fmt(r.cliffs_delta), fmt(r.prob_improvement), r.verdict]
+
+    header = ["task", f"seeds {a}", f"seeds {b}", f"mean {a}", f"mean {b}", "diff", "95% CI of diff", "Welch p",
+              "Mann–Whitney p", "Holm p", "Cohen's d", "Cliff's δ", f"P({a} > {b})", "verdict"]
+    sizes = sorted(set(chosen.groupby(["task", "method", "seed"]).size()))
+    models = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}–{sizes[-1]}"
+    md_path, csv_path = comparison_paths(results_dir, preset, a, b, metric)
+    text = "\n".join([
+        f"# `{a}` vs `{b}` on `{metric}` (preset `{preset}`)",
+        "",
+        f"Regenerated by `python -m genil compare --a {a} --b {b} --metric {metric} --preset {preset} "
+        f"--results-dir {results_dir} --bootstrap-seed {seed}`; numbers also in `{csv_path.name}`.",
+        "",
+        f"- made from: `{table_path(results_dir, preset)}`; {provenance(chosen)}",
+        f"- unit: one seed (its value is the mean over its {models} evaluated policies); "
+        "diff = mean(a) − mean(b), 95% percentile bootstrap CI "
+        f"({N_RESAMPLES} resamples, seed {seed}); Welch's t and Mann–Whitney U two-sided; "
+        "Holm correction across the task rows; P(a > b) = probability of improvement.",
+        f"- **{AGGREGATE}** row: each task's seeds standardised by that task's pooled mean and SD, then pooled; "
+        "its means and diff are in SD units and its CI is stratified by task.",
+        *([f"- skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []),
+        "",
+        markdown_table(header, [line(r) for r in result.itertuples()], "l" + "r" * 12 + "l"),
+    ])
+    write_text(md_path, text)
+    write_text(csv_path, result.to_csv(index=False))
+    return text

@@ -1,0 +1,55 @@
+"""``python -m paper_figures table1|figure3|figure4|all --preset P``: the paper's outputs from the tidy tables."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from genil.cli import DEFAULT_RESULTS, guarded
+from genil.errors import DataError
+from paper_figures import figure3, figure4, table1
+
+OUTPUTS = ("table1", "figure3", "figure4", "all")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m paper_figures", description=__doc__.splitlines()[0])
+    parser.add_argument("what", choices=OUTPUTS, help="which output (all: every one the results support)")
+    parser.add_argument("--preset", default="smoke", help="smoke | small | paper (default: smoke)")
+    parser.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS, help="tidy results tables (default: results/)")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: paper_figures/<preset>/)")
+    parser.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: every task with results)")
+    parser.add_argument("--methods", nargs="+", default=None, help="table1, figure3: only these methods (default: all)")
+    parser.add_argument("--steps", nargs="+", type=int, default=None, help="figure4: only these crossover steps")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out = args.out or Path("paper_figures") / args.preset
+    common = dict(tasks=args.tasks)
+
+    def run() -> int:
+        paths: list[Path] = []
+        if args.what in ("table1", "all"):
+            paths += table1.write(args.results_dir, args.preset, out, methods=args.methods, **common)
+        if args.what in ("figure3", "all"):
+            paths += figure3.draw(args.results_dir, args.preset, out, methods=args.methods, **common)
+        if args.what == "figure4":
+            paths += figure4.draw(args.results_dir, args.preset, out, steps=args.steps, **common)
+        elif args.what == "all":
+            try:
+                paths += figure4.draw(args.results_dir, args.preset, out, steps=args.steps, **common)
+            except DataError as error:
+                print(f"figure4 skipped: {error}", file=sys.stderr)
+        for path in paths:
+            print(path)
+        return 0
+
+    return guarded(run)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,86 @@
+"""Figure 4: GenIL policy performance against the GA's crossover step size.
+
+Reads the ablation rows of variant ``genetic.crossover_step=K`` (written by
+``python -m ablations.crossover_size``). Per task: the mean over seeds of
+each seed's mean true return (over its PPO models), with a ± 1 sd band across
+seeds (the paper's "trials"); on the right axis the mean over seeds of the
+within-seed sample std across PPO models (the paper's "five models of each
+trial"; undefined, so not drawn, with one model per seed).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import pandas as pd
+import seaborn as sns
+from matplotlib.ticker import FixedLocator, NullLocator
+
+from genil.errors import DataError
+from genil.reports import load_metric, order_tasks
+from genil.results import describe_available
+from paper_figures import style
+
+FIELD = "genetic.crossover_step"
+METHOD = "genil"
+METRIC = "return_mean"
+
+
+def variant(step: int) -> str:
+    """The tidy-table variant (and config override) of one crossover step size."""
+    return f"{FIELD}={step}"
+
+
+def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
+             steps: Sequence[int] | None = None) -> pd.DataFrame:
+    """One row per (task, step, seed): ``mean_return`` and ``model_std`` (ddof=1) over PPO models, ``n_models``."""
+    rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=[METHOD], variant=None)
+    prefix = f"{FIELD}="
+    rows = rows[rows["variant"].str.startswith(prefix)].copy()
+    if rows.empty:
+        raise DataError(f"no {prefix}K variants of {METHOD!r} in preset {preset!r}; "
+                        f"run `python -m ablations.crossover_size --preset {preset}` first")
+    rows["step"] = rows["variant"].str.removeprefix(prefix).astype(int)
+    missing = sorted(set(steps or ()) - set(rows["step"]))
+    if missing:
+        present = "; ".join(f"{t}: {sorted(g['step'].unique())}" for t, g in rows.groupby("task"))
+        raise DataError(f"no {METHOD!r} results for crossover step(s) {missing} in preset {preset!r}; "
+                        f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
+    if steps:
+        rows = rows[rows["step"].isin(steps)]
+    grouped = rows.groupby(["task", "step", "seed"])["value"]
+    return grouped.agg(mean_return="mean", model_std="std", n_models="size").reset_index()
+
+
+def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
+         steps: Sequence[int] | None = None) -> list[Path]:
+    """Write ``figure4_<task>_<preset>.png`` and ``.pdf`` per task into ``out_dir``; returns the paths."""
+    data = per_seed(results_dir, preset, tasks=tasks, steps=steps)
+    style.apply()
+    paths: list[Path] = []
+    for task in order_tasks(data["task"]):
+        mine = data[data["task"] == task]
+        fig, ax = plt.subplots(figsize=(5.2, 3.6))
+        right = ax.twinx()
+        sns.lineplot(mine, x="step", y="mean_return", errorbar="sd", marker="o", color=style.RETURN_COLOR, ax=ax,
+                     label="mean return (± sd across seeds)", legend=False)
+        sns.lineplot(mine, x="step", y="model_std", errorbar=None, marker="s", color=style.SPREAD_COLOR, ax=right,
+                     label="mean within-seed std across models", legend=False)
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(FixedLocator(sorted(mine["step"].unique())))
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.xaxis.set_major_formatter("{x:.0f}")
+        ax.set_xlabel("crossover step size (max block length)")
+        ax.set_ylabel("true return", color=style.RETURN_COLOR)
+        right.set_ylabel("std across PPO models", color=style.SPREAD_COLOR)
+        right.grid(False)
+        handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+        right.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncols=2, fontsize=7, frameon=False)
+        seeds = mine["seed"].nunique()
+        models = "/".join(str(n) for n in sorted(mine["n_models"].unique()))
+        ax.set_title(f"Figure 4: {style.task_label(task)}, {style.method_label(METHOD)} (preset {preset})\n"
+                     f"{seeds} seed(s) × {models} PPO model(s) per step", fontsize=9)
+        paths += style.save(fig, Path(out_dir) / f"figure4_{task}_{preset}")
+    return paths

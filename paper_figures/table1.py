@@ -1,0 +1,125 @@
+"""Table 1: true return of the learned policies, tasks × methods, as Markdown and LaTeX (booktabs).
+
+Measured cells are the mean and sample std (ddof=1) of ``return_mean`` (each
+policy's mean true return over its evaluation episodes) over seeds × PPO
+models, with ``n`` the number of evaluated policies; the best mean of each
+row is bold. The paper's published numbers follow in a separate, labelled
+table (:mod:`paper_figures.literature`), never in a measured column.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.reports import MISSING, load_metric, markdown_table, order_methods, order_tasks, provenance
+from genil.results import table_path
+from genil.store import write_text
+from genil.tasks import get_task
+from paper_figures import literature
+from paper_figures.style import method_label, task_label
+
+METRIC = "return_mean"
+Cells = dict[str, dict[str, tuple[float, float, int | None]]]
+"""``cells[task][method] == (mean, std, n)``; ``n`` is None for literature values."""
+
+
+def measured_cells(rows: pd.DataFrame) -> Cells:
+    """Mean, sample std and count of ``value`` per (task, method) of tidy ``return_mean`` rows."""
+    stats = rows.groupby(["task", "method"])["value"].agg(["mean", "std", "size"])
+    cells: Cells = {}
+    for (task, method), r in stats.iterrows():
+        cells.setdefault(task, {})[method] = (float(r["mean"]), float(r["std"]), int(r["size"]))
+    return cells
+
+
+def literature_cells() -> Cells:
+    return {task: {m: (avg, std, None) for m, (avg, std) in row.items()} for task, row in literature.TABLE1.items()}
+
+
+def number(value: float, decimals: int | None = None) -> str:
+    """``decimals`` places (default: one like the paper for |x| >= 10, two below); NaN is a dash."""
+    if not np.isfinite(value):
+        return MISSING
+    places = decimals if decimals is not None else (1 if abs(value) >= 10 else 2)
+    return f"{value:.{places}f}"
+
+
+def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool) -> list[tuple[str, bool]]:
+    """(text, bold) per column of one task row: Avg, Std[, n] per method; bold marks the best Avg.
+
+    Literature cells (``n is None``) keep the paper's one decimal; measured ones get adaptive decimals.
+    """
+    row = cells.get(task, {})
+    means = [row[m][0] for m in methods if m in row]
+    best = max(means) if means else np.nan
+    out: list[tuple[str, bool]] = []
+    for method in methods:
+        mean, std, n = row.get(method, (np.nan, np.nan, None))
+        decimals = 1 if n is None else None
+        out += [(number(mean, decimals), mean == best), (number(std, decimals), False)]
+        if with_n:
+            out.append((str(n) if n is not None else MISSING, False))
+    return out
+
+
+def markdown(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool) -> str:
+    header = ["Task"] + [f"{method_label(m)} {c}" for m in methods for c in (("Avg", "Std", "n") if with_n else ("Avg", "Std"))]
+    rows = [[task_label(t)] + [f"**{text}**" if bold else text for text, bold in _row_cells(cells, t, methods, with_n)]
+            for t in tasks]
+    return markdown_table(header, rows)
+
+
+def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, comment: str) -> str:
+    """A booktabs ``tabular`` (no float, so it can be ``\\input`` into any table); a midrule between domains."""
+    width = 3 if with_n else 2
+    columns = "@{}l" + "r" * (width * len(methods)) + "@{}"
+    groups = " & ".join(rf"\multicolumn{{{width}}}{{c}}{{\textbf{{{method_label(m)}}}}}" for m in methods)
+    rules = " ".join(rf"\cmidrule(lr){{{2 + i * width}-{1 + (i + 1) * width}}}" for i in range(len(methods)))
+    names = (r"Avg & Std & $n$" if with_n else "Avg & Std")
+    lines = [f"% {comment}", rf"\begin{{tabular}}{{{columns}}}", r"\toprule",
+             rf" & {groups} \\", rules, rf"\textbf{{Tasks}} & {' & '.join([names] * len(methods))} \\", r"\midrule"]
+    for i, task in enumerate(tasks):
+        if i and get_task(task).domain != get_task(tasks[i - 1]).domain:
+            lines.append(r"\midrule")
+        body = [rf"\textbf{{{text}}}" if bold else text for text, bold in _row_cells(cells, task, methods, with_n)]
+        lines.append(f"{task_label(task)} & {' & '.join(body)} \\\\".replace(MISSING, "--"))
+    lines += [r"\bottomrule", r"\end{tabular}", ""]
+    return "\n".join(lines)
+
+
+def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
+          methods: Sequence[str] | None = None) -> list[Path]:
+    """Write ``table1_<preset>.md``, ``table1_<preset>.tex`` and ``table1_literature.tex`` into ``out_dir``."""
+    rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=methods)
+    task_list, method_list = order_tasks(rows["task"]), order_methods(rows["method"])
+    cells = measured_cells(rows)
+    source = f"`{table_path(results_dir, preset)}` ({provenance(rows)})"
+    lit_methods = order_methods(m for row in literature.TABLE1.values() for m in row)
+    lit_tasks = order_tasks(literature.TABLE1)
+    text = "\n".join([
+        f"# Table 1: policy performance (preset `{preset}`)",
+        "",
+        "True return of PPO policies trained on each learned reward (BC: the cloned policy): mean and sample std "
+        "over seeds × PPO models; n = number of evaluated policies; best mean per task in bold.",
+        f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}`.",
+        "",
+        markdown(cells, task_list, method_list, with_n=True),
+        "## Published numbers (literature values, not measured here)",
+        "",
+        f"{literature.SOURCE}.",
+        "",
+        markdown(literature_cells(), lit_tasks, lit_methods, with_n=False),
+    ])
+    out_dir = Path(out_dir)
+    paths = [
+        write_text(out_dir / f"table1_{preset}.md", text),
+        write_text(out_dir / f"table1_{preset}.tex",
+                   latex(cells, task_list, method_list, True, f"Table 1, measured, preset {preset}; {source}")),
+        write_text(out_dir / "table1_literature.tex",
+                   latex(literature_cells(), lit_tasks, lit_methods, False, f"LITERATURE VALUES, not measured: {literature.SOURCE}")),
+    ]
+    return paths

@@ -1,0 +1,112 @@
+"""End-to-end runs at smoke size through the one evaluation path."""
+
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from genil.data import Demonstrations, StateOnlyDemos
+from genil.errors import GenilError
+from genil.grid import GridOptions, expand, run_grid
+from genil.methods import REGISTRY, get_method
+from genil.results import load_points, load_runs
+from genil.runner import RunSpec, execute
+
+METHODS = ("genil", "trex", "drex", "bc")
+
+
+@pytest.fixture(scope="module")
+def halfcheetah_results(halfcheetah_demos, cache_dir, tmp_path_factory):
+    results_dir = tmp_path_factory.mktemp("results")
+    results = {m: execute(RunSpec("halfcheetah", m, 0, "smoke"), "all", results_dir=results_dir, cache_dir=cache_dir, quiet=True)
+               for m in METHODS}
+    return results_dir, results
+
+
+def test_every_method_writes_tidy_rows(halfcheetah_results):
+    results_dir, results = halfcheetah_results
+    runs = load_runs(results_dir, "smoke")
+    assert set(runs["method"]) == set(METHODS)
+    for method in ("genil", "trex", "drex"):
+        metrics = set(runs[(runs.method == method) & (runs.stage == "extrapolation")]["metric"])
+        assert {"pearson", "spearman", "kendall", "partial_spearman_length", "ratio", "residual_std"} <= metrics
+    policy = runs[runs.stage == "policy"]
+    assert set(policy["metric"]) == {"return_mean", "return_std", "normalized_score", "episode_length_mean"}
+    assert set(policy[policy.method == "genil"]["trial"]) == {0, 1}, "n_models PPO models per learned reward"
+    assert runs[runs.method == "bc"]["stage"].eq("policy").all(), "BC has no reward to extrapolate"
+    points = load_points(results_dir, "smoke")
+    assert set(points["role"]) == {"bad", "good", "unseen"}
+    assert (results_dir / "smoke" / "runs.csv").is_file()
+
+
+def test_genil_extrapolates_on_smoke_halfcheetah(halfcheetah_results):
+    _, results = halfcheetah_results
+    rows = results["genil"].rows
+    spearman = rows[rows.metric == "spearman"]["value"].item()
+    assert spearman > 0.3, f"GenIL should rank the unseen checkpoints, got Spearman {spearman:.3f}"
+
+
+def test_second_identical_call_is_a_cache_hit(halfcheetah_results, cache_dir):
+    results_dir, results = halfcheetah_results
+    again = execute(RunSpec("halfcheetah", "genil", 0, "smoke"), "all", results_dir=results_dir, cache_dir=cache_dir, quiet=True)
+    assert again.cached_stages == ["fit", "extrapolation"]
+    pd.testing.assert_frame_equal(again.rows, results["genil"].rows)
+    for name in ("config.json", "environment.json", "log.txt", "fit.json", "reward.pt", "extrapolation.json", "policy_0.json"):
+        assert (again.directory / name).is_file(), name
+
+
+def test_same_seed_same_rows(halfcheetah_results, cache_dir, tmp_path):
+    results_dir, results = halfcheetah_results
+    first = results["trex"]
+    shutil.rmtree(first.directory)  # forget the run (demos stay cached): it is recomputed from scratch
+    again = execute(RunSpec("halfcheetah", "trex", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    assert again.cached_stages == []
+    pd.testing.assert_frame_equal(again.rows, first.rows)
+
+
+def test_a_killed_run_resumes_from_the_missing_stage(halfcheetah_results, cache_dir, tmp_path):
+    _, results = halfcheetah_results
+    directory = results["genil"].directory
+    (directory / "policy_1.json").unlink()  # as if killed while training PPO model 1
+    resumed = execute(RunSpec("halfcheetah", "genil", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    pd.testing.assert_frame_equal(resumed.rows, results["genil"].rows)
+
+
+def test_observation_only_methods_never_receive_actions_or_rewards(halfcheetah_demos, cache_dir, tmp_path, monkeypatch):
+    received = {}
+    for name in METHODS:
+        method_class = type(get_method(name))
+        original = method_class.fit
+
+        def spy(self, demos, task, config, rng, log, _original=original, _name=name):
+            received[_name] = demos
+            return _original(self, demos, task, config, rng, log)
+
+        monkeypatch.setattr(method_class, "fit", spy)
+    for name in METHODS:
+        execute(RunSpec("halfcheetah", name, 7, "smoke", ("snippets.n_pairs=50", "reward.epochs=1"), "spy"),
+                "extrapolation", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    for name in ("genil", "trex"):
+        assert type(received[name]) is StateOnlyDemos
+        assert not hasattr(received[name], "actions") and not hasattr(received[name].good, "rewards")
+    for name in ("drex", "bc"):
+        assert type(received[name]) is Demonstrations
+
+
+def test_registry_errors():
+    assert set(REGISTRY) == set(METHODS)
+    with pytest.raises(GenilError, match="unknown method 'genl' \\(did you mean 'genil'\\?\\)"):
+        get_method("genl")
+    with pytest.raises(GenilError, match="grid has no runs"):
+        expand(["halfcheetah"], ["genil"], [], "smoke")
+
+
+def test_atari_runs_all_four_methods_end_to_end(breakout_demos, cache_dir, tmp_path):
+    options = GridOptions(stage="all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    results = run_grid(expand(["breakout"], list(METHODS), [0], "smoke"), options)
+    runs = load_runs(tmp_path, "smoke")
+    assert set(runs["method"]) == set(METHODS)
+    assert np.isfinite(runs[runs.metric == "return_mean"]["value"]).all()
+    genil_run = next(r for r in results if r.spec.method == "genil")
+    assert (genil_run.directory / "reward.pt").is_file()
