@@ -231,6 +231,11 @@ class ExperimentConfig:
 # Presets. One code path, three sizes; budgets differ by domain.
 
 
+# PPO settings that learn quickly on HalfCheetah/Hopper at CPU budgets (smoke and small presets).
+_FAST_MUJOCO_PPO = dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0)
+_ATARI_PPO = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
+
+
 def _smoke(task: Task) -> dict[str, Any]:
     if task.domain == "mujoco":
         return dict(
@@ -239,12 +244,12 @@ def _smoke(task: Task) -> dict[str, Any]:
                 n_envs=1, updates=64, checkpoint_every=4, bad_checkpoint=8, good_checkpoint=36,
                 unseen_checkpoints=(0, 4, 12, 16, 20, 24, 28, 32, 40, 44, 48, 52, 56, 60, 64),
                 episodes_per_checkpoint=1, max_episode_steps=1000,
-                ppo=dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0),
+                ppo=_FAST_MUJOCO_PPO,
             ),
             genetic=dict(n_offspring=12, n_ranks=6, crossover_step=9),
             snippets=dict(n_pairs=600, min_length=20, max_length=60),
             reward=dict(epochs=2),
-            policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2, max_episode_steps=200,
+            policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2,
                         ppo=dict(n_steps=256, batch_size=64, n_epochs=2)),
             bc=dict(epochs=5),
             drex=dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=2, max_episode_steps=200),
@@ -266,31 +271,32 @@ def _smoke(task: Task) -> dict[str, Any]:
 
 
 def _small(task: Task) -> dict[str, Any]:
+    """CPU reproduction: the MuJoCo rows in about an hour of 2 cores, Atari extrapolation."""
     if task.domain == "mujoco":
         return dict(
+            # ~205k demonstrator steps (~2 min); 2 episodes per unseen checkpoint.
             demos=dict(
-                n_envs=1, updates=120, checkpoint_every=5, bad_checkpoint=10, good_checkpoint=60,
-                unseen_checkpoints=(0, 5, 15, 20, 30, 40, 50, 70, 80, 90, 100, 110, 120),
-                episodes_per_checkpoint=2,
-                ppo=dict(n_steps=2048, batch_size=64, n_epochs=10),
+                n_envs=1, updates=200, checkpoint_every=10, bad_checkpoint=20, good_checkpoint=100,
+                unseen_checkpoints=(0, 10, 30, 40, 50, 60, 70, 80, 90, 110, 120, 140, 160, 180, 200),
+                episodes_per_checkpoint=2, ppo=_FAST_MUJOCO_PPO,
             ),
             snippets=dict(n_pairs=3000, min_length=50, max_length=100),
             reward=dict(epochs=3),
-            policy=dict(updates=100, n_envs=1, n_models=2, eval_episodes=5),
+            # ~154k PPO steps per model on the learned reward (~1.5 min), 2 models per learned reward.
+            policy=dict(updates=150, n_envs=1, n_models=2, eval_episodes=5, ppo=_FAST_MUJOCO_PPO),
             bc=dict(epochs=50),
             drex=dict(rollouts_per_level=3),
         )
     return dict(
+        # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
         demos=dict(
-            n_envs=8, updates=200, checkpoint_every=10, bad_checkpoint=40, good_checkpoint=120,
-            unseen_checkpoints=(0, 20, 60, 80, 100, 140, 160, 200), episodes_per_checkpoint=1,
-            max_episode_steps=2000,
-            ppo=dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01),
+            n_envs=8, updates=100, checkpoint_every=10, bad_checkpoint=20, good_checkpoint=70,
+            unseen_checkpoints=(0, 10, 30, 40, 50, 60, 80, 90, 100), episodes_per_checkpoint=1,
+            max_episode_steps=2000, ppo=_ATARI_PPO,
         ),
         snippets=dict(n_pairs=2000, min_length=50, max_length=100, progress_constraint=True),
         reward=dict(epochs=1, batch_pairs=16),
-        policy=dict(updates=100, n_envs=8, n_models=1, eval_episodes=3, max_episode_steps=2000,
-                    ppo=dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)),
+        policy=dict(updates=100, n_envs=8, n_models=1, eval_episodes=3, max_episode_steps=2000, ppo=_ATARI_PPO),
         drex=dict(rollouts_per_level=2, max_episode_steps=2000),
     )
 
@@ -302,16 +308,15 @@ def _paper(task: Task) -> dict[str, Any]:
             demos=dict(),  # the dataclass defaults are the paper's MuJoCo settings
             policy=dict(updates=480, n_models=5),
         )
-    atari_ppo = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
     return dict(
         demos=dict(
             n_envs=8, updates=1400, checkpoint_every=20, bad_checkpoint=400, good_checkpoint=1000,
             unseen_checkpoints=(100, 200, 300, 500, 600, 700, 800, 900, 1100, 1200, 1300, 1400),
-            ppo=atari_ppo,
+            ppo=_ATARI_PPO,
         ),
         snippets=dict(progress_constraint=True),
         reward=dict(batch_pairs=16),
-        policy=dict(updates=3000, n_envs=8, n_models=5, ppo=atari_ppo),
+        policy=dict(updates=3000, n_envs=8, n_models=5, ppo=_ATARI_PPO),
     )
 
 

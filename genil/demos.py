@@ -26,7 +26,7 @@ from genil.data import DemoSet, Trajectory
 from genil.errors import DataError
 from genil.progress import Log, Progress
 from genil.seeding import derive_seed
-from genil.store import atomic_write, content_hash, write_json
+from genil.store import atomic_write, content_hash, locked, write_json
 from genil.tasks import Task, get_task
 
 DEMOS_CODE_VERSION = 1
@@ -188,10 +188,19 @@ def record_checkpoint(task: Task, path: Path, n_episodes: int, seed: int, max_ep
 
 
 def load_or_create_demos(config: ExperimentConfig, cache_dir: Path, log: Log) -> tuple[DemoSet, Path]:
-    """The task's demo set for this config: from the cache, or trained and recorded now."""
+    """The task's demo set for this config: from the cache, or trained and recorded now.
+
+    Holds a lock on the cache entry, so concurrent processes on one host train
+    a demonstrator once and the others wait for it.
+    """
+    directory = demos_dir(cache_dir, get_task(config.task), config.demos)
+    with locked(directory):
+        return _load_or_create_demos(config, directory, log)
+
+
+def _load_or_create_demos(config: ExperimentConfig, directory: Path, log: Log) -> tuple[DemoSet, Path]:
     task = get_task(config.task)
     demo_config = config.demos
-    directory = demos_dir(cache_dir, task, demo_config)
     path = directory / "demos.npz"
     if path.is_file():
         try:

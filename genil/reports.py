@@ -7,16 +7,16 @@ preset's own config) is ranked; ablation variants are listed, not mixed in.
 
 Statistical units:
 
-* **Leaderboard.** A run is one evaluated policy: (seed, PPO model) for
-  reward methods, one per seed for BC. Scores are demonstrator-normalised
-  true returns, ``(R - R_bad) / (R_good - R_bad)``. Per task: interquartile
-  mean over runs with a percentile bootstrap CI (for one task the stratified
-  bootstrap is the ordinary one); across tasks: the stratified bootstrap of
-  the IQM (runs resampled within each task), as in rliable.
-* **Comparison.** A *seed* is the unit (one reward-learning run; its score is
+* A *seed* is the unit everywhere (one reward-learning run; its score is
   the mean over its PPO models), because models trained on one learned
-  reward are not independent. So ``n`` counts seeds, and the verdict's
+  reward are not independent: resampling them as if they were would make
+  the intervals too narrow. So ``n`` counts seeds, and the verdict's
   "not enough seeds" means exactly that.
+* **Leaderboard.** Scores are demonstrator-normalised true returns,
+  ``(R - R_bad) / (R_good - R_bad)``. Per task: interquartile mean over
+  seeds with a percentile bootstrap CI; across tasks: the stratified
+  bootstrap of the IQM (seeds resampled within each task), as in rliable.
+* **Comparison.** Per task and aggregate, see :func:`genil.stats.compare_by_task`.
 
 Bootstraps are seeded from ``(seed, preset, task, method)`` with
 :func:`genil.seeding.make_rng`, so adding a method or task leaves the other
@@ -25,6 +25,7 @@ intervals unchanged.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -133,7 +134,7 @@ def provenance(rows: pd.DataFrame) -> str:
 
 def fmt(value: float, digits: int = 2) -> str:
     """A number for a table; NaN (nothing to show) becomes an em dash."""
-    return MISSING if value is None or not np.isfinite(value) else f"{value:.{digits}f}"
+    return MISSING if not np.isfinite(value) else f"{value:.{digits}f}"
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]], align: str | None = None) -> str:
@@ -152,30 +153,33 @@ def _ci(low: float, high: float, digits: int = 3) -> str:
     return f"[{fmt(low, digits)}, {fmt(high, digits)}]" if np.isfinite(low) else f"{MISSING} (< 2 runs)"
 
 
+def _natural(text: str) -> list[str | int]:
+    """Sort key that orders ``step=3`` before ``step=27``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
+
+
 def _presets(results_dir: Path, preset: str) -> list[str]:
     found = [p.parent.name for p in Path(results_dir).glob(f"*/{RUNS_FILE}")]
     return _ordered({*found, preset}, PRESET_ORDER)
 
 
-def _task_section(task: str, scores: pd.DataFrame, runs: pd.DataFrame, correlations: pd.DataFrame,
-                  preset: str, seed: int) -> str:
+def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, preset: str, seed: int) -> str:
     """One task's ranking: IQM of the normalised score with a bootstrap CI, and the extrapolation correlations."""
-    methods = order_methods(runs.loc[runs["task"] == task, "method"])
     entries = []
-    for method in methods:
-        x = scores.loc[(scores["task"] == task) & (scores["method"] == method), "value"].to_numpy(np.float64)
-        ret = runs.loc[(runs["task"] == task) & (runs["method"] == method) & (runs["metric"] == "return_mean"), "value"]
+    for method in order_methods(runs.loc[runs["task"] == task, "method"]):
+        mine = runs[(runs["task"] == task) & (runs["method"] == method)]
+        x = seed_means(mine[(mine["stage"] == "policy") & (mine["metric"] == SCORE)])["value"].to_numpy(np.float64)
         estimate = float(iqm(x)) if x.size else np.nan
         low, high = bootstrap_ci(x, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
-                                 seed=make_rng("leaderboard", seed, preset, task, method)) if x.size else (np.nan, np.nan)
+                                 seed=make_rng("leaderboard", seed, preset, task, method))
+        mean_return = float(mine.loc[mine["metric"] == "return_mean", "value"].mean())
         corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
         cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in CORRELATIONS]
-        seeds = runs.loc[(runs["task"] == task) & (runs["method"] == method), "seed"]
-        entries.append((estimate, method, [fmt(estimate, 3), _ci(low, high) if x.size else MISSING, str(x.size),
-                                           _join(seeds.astype(int)), fmt(float(ret.mean())), *cells]))
+        entries.append((estimate, method, [fmt(estimate, 3), _ci(low, high), str(x.size),
+                                           _join(mine["seed"].astype(int)), fmt(mean_return), *cells]))
     ranked = sorted(entries, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
     rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
-    header = ["rank", "method", "IQM score", "95% CI", "policies", "seeds", "mean return",
+    header = ["rank", "method", "IQM score", "95% CI", "n seeds", "seeds", "mean return",
               "Spearman", "Kendall", "partial Spearman (length)"]
     return f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
 
@@ -184,6 +188,7 @@ def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int) -> str:
     """Across tasks: IQM of all normalised scores, stratified bootstrap over tasks; only methods on every task."""
     tasks = order_tasks(scores["task"])
     entries, incomplete = [], []
+    scores = seed_means(scores)
     for method in order_methods(scores["method"]):
         mine = scores[scores["method"] == method]
         have = set(mine["task"])
@@ -197,7 +202,8 @@ def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int) -> str:
     entries.sort(key=lambda e: -e[0])
     rows = [[str(i + 1), f"`{m}`", fmt(e, 3), _ci(lo, hi), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
     text = f"### Aggregate across tasks ({', '.join(tasks)})\n\n"
-    text += markdown_table(["rank", "method", "IQM score", "95% CI", "policies"], rows, "rlrrr") if rows else "No method has scores on every task.\n"
+    header = ["rank", "method", "IQM score", "95% CI", "seeds (all tasks)"]
+    text += markdown_table(header, rows, "rlrrr") if rows else "No method has scores on every task.\n"
     if incomplete:
         text += f"\nNot aggregated (scores missing on some tasks): {', '.join(incomplete)}.\n"
     return text
@@ -206,7 +212,7 @@ def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int) -> str:
 def _preset_section(results_dir: Path, preset: str, seed: int) -> str:
     table = load_runs(results_dir, preset, variant=None)
     runs = table[table["variant"] == "default"]
-    variants = sorted(set(table["variant"]) - {"default"})
+    variants = sorted(set(table["variant"]) - {"default"}, key=_natural)
     lines = [f"## Preset `{preset}`", ""]
     if runs.empty:
         return "\n".join(lines + [f"No default-variant runs (variants present: {_join(variants)}).", ""])
@@ -224,7 +230,7 @@ def _preset_section(results_dir: Path, preset: str, seed: int) -> str:
         lines += ["No policy scores yet (run the policy stage); methods below are unranked.", ""]
     correlations = mean_correlations(runs)
     for task in order_tasks(runs["task"]):
-        lines.append(_task_section(task, scores, runs, correlations, preset, seed))
+        lines.append(_task_section(task, runs, correlations, preset, seed))
     return "\n".join(lines)
 
 
@@ -244,8 +250,8 @@ def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0) -> str:
         f"--bootstrap-seed {seed}` from the tidy tables; do not edit by hand.",
         "",
         "- **score**: demonstrator-normalised true return `(R - R_bad) / (R_good - R_bad)` "
-        "(0 = the bad demo, 1 = the good demo) of each evaluated policy (seed × PPO model; BC: one per seed).",
-        f"- **IQM score**: interquartile mean over the policies; **95% CI**: percentile bootstrap "
+        "(0 = the bad demo, 1 = the good demo), per seed the mean over its PPO models (BC: one policy per seed).",
+        f"- **IQM score**: interquartile mean over seeds; **95% CI**: percentile bootstrap over seeds "
         f"({N_RESAMPLES} resamples, seed {seed}), stratified by task for the aggregate.",
         "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over seeds; "
         "**partial Spearman (length)** controls for episode length. "
@@ -286,6 +292,7 @@ def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: 
     skipped = order_tasks((per_method[a] | per_method[b]) - set(common))
     chosen = rows[rows["task"].isin(common)]
     result = compare_by_task(seed_means(chosen), a=a, b=b, seed=seed, n_resamples=N_RESAMPLES, confidence=CONFIDENCE)
+    result = result.set_index("task").loc[[*common, AGGREGATE]].reset_index()  # registry order, aggregate last
     result.insert(0, "preset", preset)
     result.insert(1, "metric", metric)
     result["bootstrap_seed"] = seed

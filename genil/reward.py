@@ -34,6 +34,9 @@ Speed and memory
     the whole batch (splitting the batch into sub-batches of pairs would lose
     it).
 
+On CPUs with AMX, training runs in bf16 autocast (``RewardConfig.precision``;
+fp32 weights, optimiser, sums and loss), ~3.5x faster for the MLP.
+
 Torch threads are whatever the caller set; nothing here changes them, nor the
 global torch RNG (net initialisation is seeded inside ``torch.random.fork_rng``).
 """
@@ -57,6 +60,7 @@ from genil.store import atomic_write
 
 RewardKind = Literal["mlp", "cnn"]
 KINDS: tuple[str, ...] = ("mlp", "cnn")
+PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
 
 #: Cap on distinct states forwarded at once when ``max_states_per_batch`` is None.
 #: MLP: a state costs a few KB of activations, so a whole batch goes in one pass.
@@ -92,12 +96,17 @@ class RewardConfig:
     ``learning_rate``, ``weight_decay``: Adam.
     ``epochs``: passes over the training pairs, per ensemble member.
     ``batch_pairs``: pairs per optimiser step; the loss is the *mean* pairwise
-    cross-entropy over the batch. T-REX used one pair per step; batching is
-    what makes deduplication pay (a batch of 64 pairs of 100-300 steps over a
-    14 000-state pool forwards ~60 % of its snippet states, a batch of 256
-    ~20 %), and the default learning rate is set for batches (measured in
-    ``benchmarks/test_bench_reward.py``: 1e-3 with 64 pairs reaches the held-out
-    quality of T-REX's one-pair-per-step loop at 1e-4 ~20-40x sooner).
+    cross-entropy over the batch. T-REX used one pair per step (lr 1e-4 or
+    5e-5). Batching is what makes deduplication pay: a step costs about one
+    forward+backward per *distinct* state, and over a 14 000-state pool a
+    batch of 64 pairs of 100-300 steps has ~10 000 distinct states in 25 000
+    snippet states, a batch of 256 ~13 500 in 100 000, so large batches are
+    nearly free per step. GenIL's pool is smaller still (offspring reuse the
+    demos' states). Defaults (256 pairs, lr 2e-3, 3 epochs) were chosen on
+    ``benchmarks/test_bench_reward.py``: they reach the held-out quality of
+    T-REX's one-pair-per-step loop after 1-2 epochs (22-34 steps; lr 1e-3
+    needs ~20 % more steps, 3e-3 was less stable), and train a small
+    T-REX CNN stably on synthetic frames.
     ``ensemble_size``: independent members (own init, own shuffling); the
     model's reward is their mean.
     ``heldout_fraction``: pairs held out to report pair accuracy (0 disables).
@@ -105,17 +114,25 @@ class RewardConfig:
     ``None`` picks :data:`DEFAULT_MAX_STATES` for the net kind. Larger batches
     run in exact two-pass chunks (see the module docstring), so this bounds
     memory, not the batch.
+    ``precision``: of the training forward/backward passes. ``"bfloat16"`` is
+    CPU autocast mixed precision (fp32 weights, Adam state, segment sums and
+    loss; bf16 matmuls and convolutions): on CPUs with AMX it makes the MLP
+    step ~3.5x and the CNN step ~1.4x faster. ``"auto"`` picks bfloat16 where
+    the CPU has AMX tiles and float32 elsewhere (the choice is recorded in
+    :attr:`TrainingReport.precision`). Prediction (``per_step_rewards``,
+    ``predict_returns``, held-out accuracy) is always float32.
     """
 
     hidden_size: int = 256
     n_hidden_layers: int = 3
-    learning_rate: float = 1e-3
+    learning_rate: float = 2e-3
     weight_decay: float = 0.0
-    epochs: int = 1
-    batch_pairs: int = 64
+    epochs: int = 3
+    batch_pairs: int = 256
     ensemble_size: int = 1
     heldout_fraction: float = 0.1
     max_states_per_batch: int | None = None
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_pairs", "ensemble_size"):
@@ -142,6 +159,18 @@ class RewardConfig:
             f"must be None (per-net default) or an integer >= 1, got {self.max_states_per_batch!r}",
         )
 
+        require(
+            self.precision in PRECISIONS,
+            "reward.precision",
+            f"must be one of {', '.join(PRECISIONS)}, got {self.precision!r}",
+        )
+
+    def resolved_precision(self) -> str:
+        """``precision`` with ``"auto"`` resolved for this CPU."""
+        if self.precision != "auto":
+            return self.precision
+        return "bfloat16" if cpu_has_amx() else "float32"
+
     def max_states(self, kind: str) -> int:
         """The resolved cap on distinct states per forward pass for net ``kind``."""
         if self.max_states_per_batch is not None:
@@ -159,12 +188,31 @@ class RewardConfig:
         return cls(**dict(data))
 
 
+def cpu_has_amx() -> bool:
+    """Whether this CPU has AMX tiles (native bf16 matmul), per torch."""
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    try:
+        return bool(probe()) if probe is not None else False
+    except Exception:  # noqa: BLE001 - a private probe; absent or failing means no
+        return False
+
+
 def _check_kind(kind: str) -> str:
     require(kind in KINDS, "reward.kind", f"must be one of {', '.join(KINDS)}, got {kind!r}")
     return kind
 
 
 # --------------------------------------------------------------------------- networks
+
+#: OUTPUT_BIAS_NOTE: the final linear layer has no bias. The two snippets of a
+#: pair have the same length, so a constant added to every state's reward
+#: cancels in the T-REX loss: the output bias gets an exactly-zero gradient in
+#: exact arithmetic and float round-off (~1e-9) in practice, which Adam, being
+#: scale-free, turns into steps of ~learning_rate in a random direction. The
+#: bias would then random-walk with the summation order (chunking, threads),
+#: and a drifting constant per-step reward changes what PPO learns (a positive
+#: one pays for surviving longer). Without it the reward's offset comes only
+#: from weights that the loss actually constrains.
 
 
 class MlpReward(nn.Module):
@@ -177,7 +225,7 @@ class MlpReward(nn.Module):
         for _ in range(layers):
             modules += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
-        modules.append(nn.Linear(width, 1))
+        modules.append(nn.Linear(width, 1, bias=False))  # see OUTPUT_BIAS_NOTE
         self.net = nn.Sequential(*modules)
         self.obs_dim = obs_dim
 
@@ -223,7 +271,7 @@ class CnnReward(nn.Module):
         if h < 1 or w < 1:
             raise ConfigError(f"reward.obs_shape frames of {height}x{width} are too small for the T-REX CNN (>= 31x31)")
         self.fc = nn.Linear(CNN_FILTERS * h * w, CNN_FC_HIDDEN)
-        self.out = nn.Linear(CNN_FC_HIDDEN, 1)
+        self.out = nn.Linear(CNN_FC_HIDDEN, 1, bias=False)  # see OUTPUT_BIAS_NOTE
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         scale = (self.mask * (1.0 / 255.0)).unsqueeze(-1)  # (H, W, 1)
@@ -420,12 +468,29 @@ def _flush_tiny(grad: torch.Tensor) -> torch.Tensor:
     return grad.masked_fill(grad.abs() < GRAD_FLOOR, 0.0)
 
 
+def unique_with_inverse(pool_indices: np.ndarray, n_pool: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(pool_indices, return_inverse=True)`` for indices in ``[0, n_pool)``.
+
+    Same result (sorted unique rows, inverse map), but through an O(S + N)
+    lookup table instead of an O(S log S) sort when the pool is not much
+    larger than the batch (5x faster at 25k indices, 20x at 1.8M).
+    """
+    pool_indices = np.asarray(pool_indices, dtype=np.int64).reshape(-1)
+    if n_pool > 8 * len(pool_indices) + (1 << 16):
+        unique, inverse = np.unique(pool_indices, return_inverse=True)
+        return unique, inverse.reshape(-1).astype(np.int64, copy=False)
+    present = np.zeros(n_pool, dtype=bool)
+    present[pool_indices] = True
+    unique = np.flatnonzero(present)
+    remap = np.empty(n_pool, dtype=np.int64)
+    remap[unique] = np.arange(len(unique), dtype=np.int64)
+    return unique, remap[pool_indices]
+
+
 def _unique_states(ranked, pairs, which: np.ndarray):
     pool_indices, segment_ids = pairs.flat_indices(ranked, which)
-    unique, inverse = np.unique(pool_indices, return_inverse=True)
-    return unique, torch.from_numpy(inverse.reshape(-1).astype(np.int64)), torch.from_numpy(
-        np.asarray(segment_ids, dtype=np.int64)
-    )
+    unique, inverse = unique_with_inverse(pool_indices, len(ranked.pool))
+    return unique, torch.from_numpy(inverse), torch.from_numpy(np.asarray(segment_ids, dtype=np.int64))
 
 
 def _segment_returns(r_unique: torch.Tensor, inverse: torch.Tensor, segments: torch.Tensor, n_pairs: int) -> torch.Tensor:
@@ -433,15 +498,27 @@ def _segment_returns(r_unique: torch.Tensor, inverse: torch.Tensor, segments: to
     return returns.index_add(0, segments, r_unique[inverse]).view(n_pairs, 2)
 
 
-def _forward_states(net: nn.Module, ranked, indices: np.ndarray) -> torch.Tensor:
-    return net(torch.from_numpy(np.ascontiguousarray(ranked.gather(indices))))
+def _forward_states(net: nn.Module, ranked, indices: np.ndarray, bf16: bool = False) -> torch.Tensor:
+    obs = torch.from_numpy(np.ascontiguousarray(ranked.gather(indices)))
+    if not bf16:
+        return net(obs)
+    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        rewards = net(obs)
+    return rewards.float()
+
+
+def _forward_chunks(net: nn.Module, ranked, unique: np.ndarray, max_states: int, bf16: bool = False) -> torch.Tensor:
+    return torch.cat(
+        [_forward_states(net, ranked, unique[s : s + max_states], bf16) for s in range(0, len(unique), max_states)]
+    )
 
 
 def snippet_returns(net: nn.Module, ranked, pairs, which: np.ndarray | None = None) -> torch.Tensor:
-    """Predicted returns (B, 2) of the pairs ``which`` (all when None), with grad.
+    """Predicted returns (B, 2) of the pairs ``which`` (all when None), differentiable.
 
-    One forward of every distinct state (single pass, no chunking): meant for
-    small batches and tests; training uses :func:`accumulate_pair_gradients`.
+    One forward of every distinct state, autograd through the segment sums:
+    the simple form of what :func:`accumulate_pair_gradients` computes, for
+    small batches and tests.
     """
     which = np.arange(len(pairs.label)) if which is None else np.asarray(which, dtype=np.int64)
     unique, inverse, segments = _unique_states(ranked, pairs, which)
@@ -457,39 +534,46 @@ class StepStats:
     snippet_states: int
 
 
-def accumulate_pair_gradients(net: nn.Module, ranked, pairs, which: np.ndarray, max_states: int) -> StepStats:
+def accumulate_pair_gradients(
+    net: nn.Module, ranked, pairs, which: np.ndarray, max_states: int, precision: str = "float32"
+) -> StepStats:
     """Add d(mean T-REX loss over pairs ``which``)/d(theta) into ``net``'s ``.grad``.
 
-    Every distinct pool state of the batch is forwarded once. Up to
-    ``max_states`` distinct states: one pass. More: two exact passes in chunks
-    of ``max_states`` (module docstring), so memory is bounded by a chunk.
+    Every distinct pool state of the batch is forwarded once. The snippet
+    returns ``R`` are segment sums of the unique states' rewards ``r``, so
+    ``dL/dr_u = sum of dL/dR over the snippets containing u``: the loss
+    gradient is formed on the (B, 2) returns and pushed back to ``r`` by one
+    index_add, then through the net with ``r.backward(weights)`` (no autograd
+    graph over the S snippet states). Up to ``max_states`` distinct states:
+    one forward with grad. More: a no-grad forward in chunks, then each chunk
+    forwarded again with grad and back-propagated with its weights, so memory
+    is bounded by one chunk; the gradient is the same. ``precision``:
+    ``"float32"`` or ``"bfloat16"`` (CPU autocast for the net only).
     """
+    bf16 = precision == "bfloat16"
     which = np.asarray(which, dtype=np.int64)
     n_pairs = len(which)
     labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which])
     unique, inverse, segments = _unique_states(ranked, pairs, which)
     n_unique = len(unique)
-    if n_unique <= max_states:
-        returns = _segment_returns(_forward_states(net, ranked, unique), inverse, segments, n_pairs)
-        returns.register_hook(_flush_tiny)
-        loss = trex_loss(returns, labels)
-        loss.backward()
-        returns = returns.detach()
+    one_pass = n_unique <= max_states
+    if one_pass:
+        r_unique = _forward_states(net, ranked, unique, bf16)
     else:
         with torch.no_grad():
-            r_unique = torch.cat(
-                [_forward_states(net, ranked, unique[s : s + max_states]) for s in range(0, n_unique, max_states)]
-            )
-        returns = _segment_returns(r_unique, inverse, segments, n_pairs).requires_grad_(True)
-        loss = trex_loss(returns, labels)
-        (grad_returns,) = torch.autograd.grad(loss, returns)
-        grad_returns = _flush_tiny(grad_returns)
-        weights = torch.zeros(n_unique, dtype=grad_returns.dtype).index_add_(
-            0, inverse, grad_returns.reshape(-1)[segments]
-        )
+            r_unique = _forward_chunks(net, ranked, unique, max_states, bf16)
+    with torch.no_grad():
+        returns = _segment_returns(r_unique.detach(), inverse, segments, n_pairs)
+    leaf = returns.clone().requires_grad_(True)
+    loss = trex_loss(leaf, labels)
+    (grad_returns,) = torch.autograd.grad(loss, leaf)
+    grad_returns = _flush_tiny(grad_returns).reshape(-1)
+    weights = torch.zeros(n_unique, dtype=grad_returns.dtype).index_add_(0, inverse, grad_returns[segments])
+    if one_pass:
+        r_unique.backward(weights)
+    else:
         for s in range(0, n_unique, max_states):
-            _forward_states(net, ranked, unique[s : s + max_states]).backward(weights[s : s + max_states])
-        returns = returns.detach()
+            _forward_states(net, ranked, unique[s : s + max_states], bf16).backward(weights[s : s + max_states])
     correct = int(((returns[:, 1] > returns[:, 0]).long() == labels).sum())
     return StepStats(float(loss.detach()), correct, n_pairs, n_unique, len(inverse))
 
@@ -504,10 +588,7 @@ def pair_accuracy(net: nn.Module, ranked, pairs, max_states: int, which: np.ndar
     if len(which) == 0:
         return float("nan")
     unique, inverse, segments = _unique_states(ranked, pairs, which)
-    r_unique = torch.cat(
-        [_forward_states(net, ranked, unique[s : s + max_states]) for s in range(0, len(unique), max_states)]
-    )
-    returns = _segment_returns(r_unique, inverse, segments, len(which))
+    returns = _segment_returns(_forward_chunks(net, ranked, unique, max_states), inverse, segments, len(which))
     labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which])
     return float(((returns[:, 1] > returns[:, 0]).long() == labels).double().mean())
 
@@ -541,6 +622,7 @@ class TrainingReport:
     n_heldout_pairs: int
     ensemble_heldout_acc: float
     seconds: float
+    precision: str = "float32"
 
     def _column(self, name: str) -> tuple:
         return tuple(getattr(record, name) for record in self.records)
@@ -622,6 +704,7 @@ def train_reward(
     if n_total == 0:
         raise DataError("no snippet pairs to train the reward on; sample more pairs (ranking.n_pairs) or rank more trajectories")
     max_states = config.max_states(model_kind)
+    precision = config.resolved_precision()
     if config.heldout_fraction > 0:
         train_pairs, heldout_pairs = pairs.split(config.heldout_fraction, rng)
     else:
@@ -655,7 +738,7 @@ def train_reward(
             for start in range(0, n_train, config.batch_pairs):
                 batch = order[start : start + config.batch_pairs]
                 optimizer.zero_grad(set_to_none=True)
-                stats = accumulate_pair_gradients(net, ranked, train_pairs, batch, max_states)
+                stats = accumulate_pair_gradients(net, ranked, train_pairs, batch, max_states, precision)
                 optimizer.step()
                 step += 1
                 steps += 1
@@ -687,7 +770,7 @@ def train_reward(
             say(
                 f"reward member {member + 1}/{config.ensemble_size} epoch {epoch + 1}/{config.epochs}: "
                 f"loss {record.loss:.4f}, train acc {record.train_acc:.3f}, held-out acc {heldout_acc:.3f} "
-                f"({n_heldout} pairs), {seconds:.1f}s, forwarded {forwarded}/{snippet_states} snippet states"
+                f"({n_heldout} pairs), {seconds:.1f}s ({precision}), forwarded {forwarded}/{snippet_states} snippet states"
             )
             if stop:
                 break
@@ -700,5 +783,5 @@ def train_reward(
         say(f"reward ensemble of {config.ensemble_size}: held-out acc {ensemble_acc:.3f}")
     else:
         ensemble_acc = records[-1].heldout_acc
-    report = TrainingReport(tuple(records), n_train, n_heldout, ensemble_acc, time.perf_counter() - started)
+    report = TrainingReport(tuple(records), n_train, n_heldout, ensemble_acc, time.perf_counter() - started, precision)
     return model, report

@@ -146,6 +146,8 @@ def fit_or_load(spec: RunSpec, config: ExperimentConfig, demo_set: DemoSet, dire
         learned = load_learned(directory, report)
         if learned is not None:
             return learned, True
+    if (directory / "fit.json").exists():
+        log(f"{spec.label()}: the cached fit in {directory} is unreadable or incomplete; fitting again")
     method = get_method(spec.method)
     task = get_task(spec.task)
     demos = demo_set.observations_only() if method.observation_only else demo_set.training_view()
@@ -233,15 +235,26 @@ def policy_stage(spec: RunSpec, config: ExperimentConfig, learned: Learned, dire
     return results
 
 
-def tidy_rows(spec: RunSpec, key: str, version: str, demo_set: DemoSet, extrapolation: dict | None, policies: list[dict]) -> pd.DataFrame:
+def demo_returns(demo_set: DemoSet, horizon: int | None) -> tuple[float, float]:
+    """True returns of the bad and good demos over their first ``horizon`` steps.
+
+    The normalised score compares a policy evaluated over at most ``horizon``
+    steps with the demos over the same horizon, never a capped evaluation
+    with full-length demos.
+    """
+    bad, good = demo_set.trajectories[demo_set.bad], demo_set.trajectories[demo_set.good]
+    return float(bad.rewards[:horizon].sum()), float(good.rewards[:horizon].sum())
+
+
+def tidy_rows(spec: RunSpec, key: str, version: str, demo_set: DemoSet, extrapolation: dict | None,
+              policies: list[dict], horizon: int | None) -> pd.DataFrame:
     rows = []
     base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant, "seed": spec.seed,
             "config_hash": key, "code_version": version}
     if extrapolation is not None:
         for metric, value in sorted(extrapolation["metrics"].items()):
             rows.append({**base, "trial": 0, "stage": "extrapolation", "metric": metric, "value": float(value)})
-    bad = demo_set.trajectories[demo_set.bad].episode_return
-    good = demo_set.trajectories[demo_set.good].episode_return
+    bad, good = demo_returns(demo_set, horizon)
     for record in policies:
         returns = np.asarray(record["returns"])
         values = {
@@ -292,7 +305,7 @@ def execute(
     cached = ["fit"] if fit_cached else []
     extrapolation = None
     if stage in ("extrapolation", "all"):
-        cached += ["extrapolation"] if (directory / "extrapolation.json").is_file() else []
+        cached += ["extrapolation"] if _read_json(directory / "extrapolation.json") is not None else []
         extrapolation = extrapolation_stage(spec, learned, demo_set, directory)
         if extrapolation is not None:
             m = extrapolation["metrics"]
@@ -302,7 +315,7 @@ def execute(
     if stage in ("policy", "all"):
         policies = policy_stage(spec, config, learned, directory, log)
 
-    rows = tidy_rows(spec, key, version, demo_set, extrapolation, policies)
+    rows = tidy_rows(spec, key, version, demo_set, extrapolation, policies, config.policy.max_episode_steps)
     points = point_rows(spec, key, extrapolation)
     if not rows.empty:
         upsert(table_path(results_dir, spec.preset), rows, RUN_KEY, RUN_COLUMNS)

@@ -45,7 +45,7 @@ def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = No
     rows["step"] = rows["variant"].str.removeprefix(prefix).astype(int)
     missing = sorted(set(steps or ()) - set(rows["step"]))
     if missing:
-        present = "; ".join(f"{t}: {sorted(g['step'].unique())}" for t, g in rows.groupby("task"))
+        present = "; ".join(f"{t}: {sorted(map(int, g['step'].unique()))}" for t, g in rows.groupby("task"))
         raise DataError(f"no {METHOD!r} results for crossover step(s) {missing} in preset {preset!r}; "
                         f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
     if steps:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -32,3 +37,83 @@ def halfcheetah_demos(cache_dir):
 def breakout_demos(cache_dir):
     """The real smoke-preset Breakout demo set (tiny CNN PPO demonstrator)."""
     return _smoke_demos("breakout", cache_dir)
+
+
+# ----------------------------------------------------------------------------
+# Results directories for the report / figure / ablation views.
+
+
+class SmokeResults(NamedTuple):
+    results_dir: Path
+    cache_dir: Path
+    crossover_argv: list[str]
+    """The ``python -m ablations.crossover_size`` arguments that made the variant rows (rerun them: all cached)."""
+    figures_dir: Path
+
+
+@pytest.fixture(scope="session")
+def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos) -> SmokeResults:
+    """Real smoke runs on HalfCheetah: every method, seeds 0-1, all stages; plus GenIL at crossover steps 3 and 9.
+
+    ~30 s beyond the demo fixture (step 9 is the preset's own value, so those cells are cached).
+    """
+    from ablations import crossover_size
+    from genil.grid import GridOptions, expand, run_grid
+
+    results = tmp_path_factory.mktemp("smoke_results")
+    figures = tmp_path_factory.mktemp("smoke_figures")
+    specs = expand(["halfcheetah"], ["genil", "trex", "drex", "bc"], [0, 1], "smoke")
+    run_grid(specs, GridOptions(stage="all", results_dir=results, cache_dir=cache_dir, quiet=True))
+    argv = ["--steps", "3", "9", "--seeds", "0", "1", "--results-dir", str(results), "--cache-dir", str(cache_dir),
+            "--out", str(figures), "--quiet"]
+    assert crossover_size.main(argv) == 0
+    return SmokeResults(results, cache_dir, argv, figures)
+
+
+SYNTHETIC_MEANS = {"genil": 1.0, "trex": 0.5, "drex": 0.2, "bc": 0.0}
+"""Synthetic normalised-score means per method: a clear, known ranking."""
+
+
+@pytest.fixture(scope="session")
+def synthetic_results(tmp_path_factory) -> Path:
+    """Tidy tables with the real schema, preset ``small``: 2 tasks × 4 methods × 6 seeds × 2 models (BC: 1)."""
+    from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for task, scale in (("halfcheetah", 1000.0), ("breakout", 10.0)):
+        for method, mean in SYNTHETIC_MEANS.items():
+            base = {"preset": "small", "task": task, "method": method, "variant": "default", "code_version": "synthetic"}
+            for seed in range(6):
+                run = {**base, "seed": seed, "config_hash": f"{method}{seed}"}
+                if method != "bc":
+                    for metric in ("spearman", "kendall", "partial_spearman_length", "ratio"):
+                        rows.append({**run, "trial": 0, "stage": "extrapolation", "metric": metric, "value": mean / 1.5})
+                for trial in range(1 if method == "bc" else 2):
+                    score = mean + 0.1 * rng.normal()
+                    values = {"normalized_score": score, "return_mean": scale * score, "return_std": scale * 0.1,
+                              "episode_length_mean": 1000.0}
+                    rows += [{**run, "trial": trial, "stage": "policy", "metric": m, "value": v} for m, v in values.items()]
+    results = tmp_path_factory.mktemp("synthetic_results")
+    upsert(table_path(results, "small"), pd.DataFrame(rows, columns=list(RUN_COLUMNS)), RUN_KEY, RUN_COLUMNS)
+    return results
+
+
+def _markdown_tables(text: str) -> list[list[list[str]]]:
+    """Every Markdown table in ``text`` as rows of stripped cells, the header first and the rule dropped."""
+    tables, current = [], []
+    for line in [*text.splitlines(), ""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(set(c) <= set("-:") for c in cells):
+                current.append(cells)
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+@pytest.fixture
+def markdown_tables():
+    """``markdown_tables(text)``: the Markdown tables of a report, header row first."""
+    return _markdown_tables

@@ -110,3 +110,12 @@ def test_atari_runs_all_four_methods_end_to_end(breakout_demos, cache_dir, tmp_p
     assert np.isfinite(runs[runs.metric == "return_mean"]["value"]).all()
     genil_run = next(r for r in results if r.spec.method == "genil")
     assert (genil_run.directory / "reward.pt").is_file()
+
+
+def test_normalised_score_compares_over_the_evaluation_horizon(halfcheetah_demos):
+    from genil.runner import demo_returns
+
+    bad, good = halfcheetah_demos.trajectories[0], halfcheetah_demos.trajectories[1]
+    assert demo_returns(halfcheetah_demos, None) == (bad.episode_return, good.episode_return)
+    short_bad, short_good = demo_returns(halfcheetah_demos, 200)
+    assert short_bad == pytest.approx(bad.rewards[:200].sum()) and short_good == pytest.approx(good.rewards[:200].sum())

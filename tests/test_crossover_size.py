@@ -1,0 +1,61 @@
+"""``python -m ablations.crossover_size``: grid cells, tidy variant rows, caching, Figure 4."""
+
+from __future__ import annotations
+
+import matplotlib.image as mpimg
+import pandas as pd
+
+from ablations import crossover_size
+
+
+def test_default_is_the_smoke_grid() -> None:
+    args = crossover_size.build_parser().parse_args([])
+    assert (args.tasks, args.steps, args.seeds, args.preset, args.stage) == (
+        ["halfcheetah"], [1, 3, 9, 27], [0, 1, 2], "smoke", "all")
+    cells = crossover_size.specs(args.tasks, args.steps, args.seeds, args.preset)
+    assert len(cells) == 12 and {c.method for c in cells} == {"genil"}
+    assert {(c.overrides, c.variant) for c in cells} == {
+        ((f"genetic.crossover_step={k}",), f"genetic.crossover_step={k}") for k in (1, 3, 9, 27)}
+    assert {c.config().genetic.crossover_step for c in cells} == {1, 3, 9, 27}
+
+
+def test_rows_and_figure(smoke_results) -> None:
+    runs = pd.read_parquet(smoke_results.results_dir / "smoke" / "runs.parquet")
+    variants = runs[runs["variant"].str.startswith("genetic.crossover_step=")]
+    assert set(variants["variant"]) == {"genetic.crossover_step=3", "genetic.crossover_step=9"}
+    assert set(variants["method"]) == {"genil"} and set(variants["seed"]) == {0, 1}
+    policy = variants[(variants["stage"] == "policy") & (variants["metric"] == "return_mean")]
+    assert len(policy) == 2 * 2 * 2  # steps × seeds × PPO models
+    hashes = variants.groupby("variant")["config_hash"].unique()
+    default = set(runs.loc[(runs["variant"] == "default") & (runs["method"] == "genil"), "config_hash"])
+    assert set(hashes["genetic.crossover_step=9"]) == default  # the preset's own value: same cached runs
+    assert not set(hashes["genetic.crossover_step=3"]) & default
+    image = mpimg.imread(smoke_results.figures_dir / "figure4_halfcheetah_smoke.png")
+    assert image.ndim == 3 and image.std() > 0.01
+    assert (smoke_results.figures_dir / "figure4_halfcheetah_smoke.pdf").read_bytes().startswith(b"%PDF")
+
+
+def test_rerun_is_cached(smoke_results, capsys) -> None:
+    runs_dir = smoke_results.cache_dir / "runs" / "smoke" / "halfcheetah" / "genil"
+    stamps = {p: p.stat().st_mtime_ns for p in runs_dir.glob("*/*.json") if p.name != "environment.json" and p.name != "config.json"}
+    table = smoke_results.results_dir / "smoke" / "runs.parquet"
+    before = pd.read_parquet(table)
+    assert crossover_size.main(smoke_results.crossover_argv) == 0
+    out = capsys.readouterr().out
+    assert "mean_model_std" in out and out.strip().endswith("figure4_halfcheetah_smoke.pdf")
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing refitted or retrained
+    pd.testing.assert_frame_equal(pd.read_parquet(table), before)
+
+
+def test_extrapolation_stage_skips_the_figure(smoke_results, capsys) -> None:
+    argv = [*smoke_results.crossover_argv, "--stage", "extrapolation"]
+    assert crossover_size.main(argv) == 0
+    assert "Figure 4 needs the policy stage" in capsys.readouterr().out
+
+
+def test_bad_step_is_a_clear_error(smoke_results, capsys) -> None:
+    argv = ["--steps", "0", "--seeds", "0", "--results-dir", str(smoke_results.results_dir),
+            "--cache-dir", str(smoke_results.cache_dir), "--quiet"]
+    assert crossover_size.main(argv) == 2
+    message = capsys.readouterr().err
+    assert message.startswith("error: ") and "genetic.crossover_step" in message

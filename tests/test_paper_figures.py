@@ -1,0 +1,118 @@
+"""View-level tests of ``python -m paper_figures``: files written, images decode, tables well-formed."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import pytest
+
+from paper_figures import literature
+from paper_figures.__main__ import main
+
+PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "genil-paper.tex"
+
+
+def assert_image_pair(stem: Path) -> None:
+    """``stem.png`` decodes to a non-trivial RGBA image and ``stem.pdf`` is a PDF."""
+    image = mpimg.imread(stem.with_suffix(".png"))
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+    assert image.std() > 0.01  # something was drawn
+    assert stem.with_suffix(".pdf").read_bytes().startswith(b"%PDF")
+
+
+def latex_widths(tex: str) -> tuple[int, list[int]]:
+    """Columns of the ``tabular`` spec, and the width of each ``\\\\``-terminated row (multicolumns counted)."""
+    assert tex.count(r"\begin{tabular}") == 1 and tex.count(r"\end{tabular}") == 1
+    assert tex.index(r"\toprule") < tex.index(r"\midrule") < tex.index(r"\bottomrule") < tex.index(r"\end{tabular}")
+    spec = re.search(r"\\begin\{tabular\}\{(.*)\}", tex).group(1).replace("@{}", "")
+
+    def width(cell: str) -> int:
+        multi = re.search(r"\\multicolumn\{(\d+)\}", cell)
+        return int(multi.group(1)) if multi else 1
+
+    rows = [line.removesuffix(r"\\").split("&") for line in tex.splitlines() if line.endswith(r"\\")]
+    return len(spec), [sum(width(c) for c in cells) for cells in rows]
+
+
+@pytest.fixture(scope="module")
+def figures(smoke_results, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("paper_figures")
+    assert main(["all", "--preset", "smoke", "--results-dir", str(smoke_results.results_dir), "--out", str(out)]) == 0
+    return out
+
+
+def test_all_writes_every_output(figures) -> None:
+    names = {p.name for p in figures.iterdir()}
+    assert names == {
+        "table1_smoke.md", "table1_smoke.tex", "table1_literature.tex",
+        "figure3_halfcheetah_smoke.png", "figure3_halfcheetah_smoke.pdf",
+        "figure4_halfcheetah_smoke.png", "figure4_halfcheetah_smoke.pdf",
+    }
+    assert_image_pair(figures / "figure3_halfcheetah_smoke")
+    assert_image_pair(figures / "figure4_halfcheetah_smoke")
+
+
+def test_table1_markdown(figures, markdown_tables) -> None:
+    text = (figures / "table1_smoke.md").read_text()
+    measured, published = markdown_tables(text)
+    assert measured[0] == ["Task"] + [f"{m} {c}" for m in ("GenIL", "T-REX", "D-REX", "BC") for c in ("Avg", "Std", "n")]
+    assert [r[0] for r in measured[1:]] == ["HalfCheetah"]
+    row = measured[1]
+    assert [row[3], row[6], row[9], row[12]] == ["4", "4", "4", "2"]  # 2 seeds × 2 models; BC one policy per seed
+    averages = [row[i] for i in (1, 4, 7, 10)]
+    assert sum(a.startswith("**") for a in averages) >= 1
+    best = max(float(a.strip("*")) for a in averages)
+    assert all(a.startswith("**") == (float(a.strip("*")) == best) for a in averages)
+    # Literature values stay in their own, labelled table.
+    assert text.index("literature values, not measured here") < text.index("| Hopper")
+    assert published[1] == ["HalfCheetah", "**1765.9**", "383.7", "1397.3", "408.7", "378.4", "542.1", "-364.3", "2.0"]
+    assert "1765.9" not in "".join("".join(r) for r in measured)
+
+
+def test_table1_latex_is_well_formed(figures) -> None:
+    for name, width in (("table1_smoke.tex", 13), ("table1_literature.tex", 9)):
+        tex = (figures / name).read_text()
+        n_columns, widths = latex_widths(tex)
+        assert n_columns == width and len(widths) >= 3
+        assert set(widths) == {width}, name
+    assert r"\textbf{" in (figures / "table1_smoke.tex").read_text().split(r"\midrule")[1]
+    assert "LITERATURE VALUES" in (figures / "table1_literature.tex").read_text().splitlines()[0]
+
+
+def test_table1_on_several_tasks(synthetic_results, tmp_path, markdown_tables) -> None:
+    assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), "--out", str(tmp_path),
+                 "--methods", "genil", "bc"]) == 0
+    measured = markdown_tables((tmp_path / "table1_small.md").read_text())[0]
+    assert len(measured[0]) == 7 and [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout"]
+    assert all(r[1].startswith("**") and not r[4].startswith("**") for r in measured[1:])
+    tex = (tmp_path / "table1_small.tex").read_text()
+    assert tex.split(r"\bottomrule")[0].count(r"\midrule") == 2  # header rule + MuJoCo/Atari split
+
+
+@pytest.mark.skipif(not PAPER.is_file(), reason="the paper's source is not beside this checkout")
+def test_literature_values_match_the_paper() -> None:
+    source = PAPER.read_text()
+    for task, row in literature.TABLE1.items():
+        line = next(t for t in source.splitlines() if t.lower().startswith(rf"\textbf{{{task}}}"))
+        numbers = [float(x) for x in re.findall(r"-?\d+\.\d", line)]
+        assert numbers == [v for m in ("genil", "trex", "drex", "bc") for v in row[m]], task
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["figure3", "--tasks", "hopper"], "hopper"),
+        (["figure3", "--methods", "bc"], "bc"),
+        (["table1", "--methods", "gail"], "gail"),
+        (["figure4", "--steps", "27"], "steps present: halfcheetah: [3, 9]"),
+    ],
+)
+def test_missing_results_are_named(smoke_results, tmp_path, capsys, argv, expected) -> None:
+    code = main([*argv, "--preset", "smoke", "--results-dir", str(smoke_results.results_dir), "--out", str(tmp_path)])
+    assert code == 2
+    message = capsys.readouterr().err
+    assert message.startswith("error: ") and expected in message
+    assert "halfcheetah: " in message  # what exists
+    assert not list(tmp_path.iterdir())

@@ -1,0 +1,107 @@
+"""View-level tests of the leaderboard and comparison reports (the statistics are tested in test_stats.py)."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from genil.cli import main
+from genil.errors import DataError
+from genil.reports import comparison_paths, write_comparison, write_leaderboard
+
+BOARD_HEADER = ["rank", "method", "IQM score", "95% CI", "n seeds", "seeds", "mean return",
+                "Spearman", "Kendall", "partial Spearman (length)"]
+
+
+def section(text: str, heading: str) -> str:
+    """The text of ``### heading`` up to the next heading."""
+    return text.split(f"### {heading}", 1)[1].split("\n#", 1)[0]
+
+
+def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> None:
+    results = smoke_results.results_dir
+    assert main(["leaderboard", "--preset", "smoke", "--results-dir", str(results)]) == 0
+    text = (results / "LEADERBOARD.md").read_text()
+    assert capsys.readouterr().out.strip() == text.strip()
+    assert "## Preset `smoke`" in text and "seeds 0, 1; 8 runs" in text
+    runs = pd.read_parquet(results / "smoke" / "runs.parquet")
+    assert f"code {runs['code_version'].iloc[0]}" in text
+    assert "`genetic.crossover_step=3`, `genetic.crossover_step=9`" in text  # listed, not ranked
+
+    table = markdown_tables(section(text, "halfcheetah"))[0]
+    assert table[0] == BOARD_HEADER
+    assert sorted(r[1] for r in table[1:]) == ["`bc`", "`drex`", "`genil`", "`trex`"]
+    assert [r[0] for r in table[1:]] == ["1", "2", "3", "4"]
+    scores = [float(r[2]) for r in table[1:]]
+    assert scores == sorted(scores, reverse=True)
+    by_method = {r[1]: r for r in table[1:]}
+    assert by_method["`bc`"][7:] == ["—", "—", "—"] and by_method["`bc`"][4] == "2"
+    assert by_method["`genil`"][4] == "2" and by_method["`genil`"][5] == "0, 1"  # seeds, not seeds x PPO models
+    for row in table[1:]:
+        low, high = (float(x) for x in row[3].strip("[]").split(","))
+        assert low <= float(row[2]) <= high
+    aggregate = markdown_tables(section(text, "Aggregate across tasks"))[0]
+    assert len(aggregate) == 5 and aggregate[0] == ["rank", "method", "IQM score", "95% CI", "seeds (all tasks)"]
+
+
+def test_leaderboard_is_seeded(synthetic_results) -> None:
+    assert write_leaderboard(synthetic_results, "small", seed=3) == write_leaderboard(synthetic_results, "small", seed=3)
+    assert write_leaderboard(synthetic_results, "small", seed=3) != write_leaderboard(synthetic_results, "small", seed=4)
+
+
+def test_leaderboard_ranks_and_aggregates_tasks(synthetic_results, markdown_tables) -> None:
+    text = write_leaderboard(synthetic_results, "small")
+    for heading in ("Aggregate across tasks", "halfcheetah", "breakout"):
+        table = markdown_tables(section(text, heading))[0]
+        assert [r[1] for r in table[1:]] == ["`genil`", "`trex`", "`drex`", "`bc`"]
+    assert "### Aggregate across tasks (halfcheetah, breakout)" in text
+    assert text.index("### halfcheetah") < text.index("### breakout")  # registry order: MuJoCo first
+
+
+def test_leaderboard_keeps_every_preset(synthetic_results, smoke_results, tmp_path) -> None:
+    for preset, source in (("small", synthetic_results), ("smoke", smoke_results.results_dir)):
+        (tmp_path / preset).mkdir()
+        (tmp_path / preset / "runs.parquet").write_bytes((source / preset / "runs.parquet").read_bytes())
+    text = write_leaderboard(tmp_path, "small")
+    assert text.index("## Preset `smoke`") < text.index("## Preset `small`")
+
+
+def test_comparison_on_smoke_runs(smoke_results, markdown_tables) -> None:
+    results = smoke_results.results_dir
+    assert main(["compare", "--a", "genil", "--b", "trex", "--preset", "smoke", "--results-dir", str(results)]) == 0
+    md_path, csv_path = comparison_paths(results, "smoke", "genil", "trex")
+    assert md_path.name == "compare_genil_vs_trex.md"
+    table = markdown_tables(md_path.read_text())[0]
+    assert len(table[0]) == 14 and [r[0] for r in table[1:]] == ["`halfcheetah`", "`aggregate`"]
+    assert all(r[1] == r[2] == "2" for r in table[1:])  # two seeds each: the unit is the seed
+    assert all(r[-1].startswith("not enough seeds") for r in table[1:])
+    frame = pd.read_csv(csv_path)
+    assert list(frame["task"]) == ["halfcheetah", "aggregate"]
+    assert {"preset", "metric", "mean_diff", "diff_ci_low", "welch_p", "mannwhitney_p", "p_holm", "cohens_d",
+            "cliffs_delta", "prob_improvement", "verdict", "bootstrap_seed"} <= set(frame.columns)
+
+
+def test_comparison_verdict_with_enough_seeds(synthetic_results, markdown_tables) -> None:
+    text = write_comparison(synthetic_results, "small", "genil", "trex", seed=1)
+    rows = markdown_tables(text)[0][1:]
+    assert [r[0] for r in rows] == ["`halfcheetah`", "`breakout`", "`aggregate`"]
+    assert all(r[-1].startswith("genil better than trex") for r in rows)
+    assert write_comparison(synthetic_results, "small", "genil", "trex", seed=1) == text
+    other = comparison_paths(synthetic_results, "small", "genil", "trex", "return_mean")[0]
+    write_comparison(synthetic_results, "small", "genil", "trex", metric="return_mean")
+    assert other.name == "compare_genil_vs_trex_return_mean.md" and other.is_file()
+
+
+def test_missing_method_lists_what_exists(smoke_results, capsys) -> None:
+    argv = ["compare", "--a", "genil", "--b", "gail", "--preset", "smoke", "--results-dir", str(smoke_results.results_dir)]
+    assert main(argv) == 2
+    message = capsys.readouterr().err
+    assert message.startswith("error: ") and "gail" in message
+    assert "halfcheetah: bc, drex, genil, trex" in message
+
+
+def test_missing_preset_and_metric_are_clear(synthetic_results, tmp_path, capsys) -> None:
+    assert main(["leaderboard", "--preset", "paper", "--results-dir", str(tmp_path)]) == 2
+    assert "no results for preset 'paper'" in capsys.readouterr().err
+    with pytest.raises(DataError, match="metrics present"):
+        write_comparison(synthetic_results, "small", "genil", "trex", metric="nonsense")
