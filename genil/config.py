@@ -280,7 +280,10 @@ def _small(task: Task) -> dict[str, Any]:
                 unseen_checkpoints=(0, 10, 30, 40, 50, 60, 70, 80, 90, 110, 120, 140, 160, 180, 200),
                 episodes_per_checkpoint=2, ppo=_FAST_MUJOCO_PPO,
             ),
-            snippets=dict(n_pairs=3000, min_length=50, max_length=100),
+            # Hopper's early checkpoints fall within ~30 steps, so its snippets are short (T-REX's MuJoCo
+            # snippets were at most 40 steps); HalfCheetah episodes always last 1000 steps.
+            snippets=dict(n_pairs=3000, min_length=10, max_length=30) if task.name == "hopper"
+            else dict(n_pairs=3000, min_length=50, max_length=100),
             reward=dict(epochs=3),
             # ~154k PPO steps per model on the learned reward (~1.5 min), 2 models per learned reward.
             policy=dict(updates=150, n_envs=1, n_models=2, eval_episodes=5, ppo=_FAST_MUJOCO_PPO),

@@ -63,7 +63,8 @@ def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
     )
 
 
-def progress_callback(what: str, total_updates: int, log: Log, on_update: Callable[[int], None] | None = None):
+def progress_callback(what: str, total_updates: int, log: Log, on_update: Callable[[int], None] | None = None,
+                      steps_per_update: int | None = None):
     """An SB3 callback that calls ``on_update(k)`` after PPO update k and logs progress."""
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -71,7 +72,7 @@ def progress_callback(what: str, total_updates: int, log: Log, on_update: Callab
         def __init__(self) -> None:
             super().__init__()
             self.rollouts = 0
-            self.progress = Progress(what, total_updates, log, unit="updates")
+            self.progress = Progress(what, total_updates, log, unit="updates", steps_per_unit=steps_per_update)
 
         def _on_rollout_start(self) -> None:
             # Rollout k+1 starts right after update k.
@@ -116,7 +117,8 @@ def train_demonstrator(task: Task, config: DemoConfig, directory: Path, log: Log
     log(f"demos {task.name}: training PPO for {config.updates} updates ({config.timesteps:,} steps)")
     started = time.perf_counter()
     save(0)
-    model.learn(total_timesteps=config.timesteps, callback=progress_callback(f"demonstrator {task.name}", config.updates, log, save))
+    model.learn(total_timesteps=config.timesteps, callback=progress_callback(
+        f"demonstrator {task.name}", config.updates, log, save, config.n_envs * config.ppo.n_steps))
     venv.close()
     log(f"demos {task.name}: trained in {time.perf_counter() - started:.0f}s")
     return paths

@@ -27,10 +27,12 @@ def make_log(log_file: Path | None = None, quiet: bool = False) -> Log:
 
 
 class Progress:
-    """Reports ``what: done/total (pct), rate unit/s, ETA`` at most every ``every_s`` seconds."""
+    """Reports ``what: done/total (pct), rate unit/s[, env steps/s], ETA`` at most every ``every_s`` seconds."""
 
-    def __init__(self, what: str, total: int, log: Log, unit: str = "steps", every_s: float = 5.0):
+    def __init__(self, what: str, total: int, log: Log, unit: str = "steps", every_s: float = 5.0,
+                 steps_per_unit: int | None = None):
         self.what, self.total, self.log, self.unit, self.every_s = what, total, log, unit, every_s
+        self.steps_per_unit = steps_per_unit
         self.start = self.last = time.perf_counter()
 
     def update(self, done: int, force: bool = False) -> None:
@@ -42,4 +44,6 @@ class Progress:
         rate = done / elapsed
         eta = timedelta(seconds=round((self.total - done) / rate)) if rate > 0 else "?"
         pct = 100.0 * done / max(self.total, 1)
-        self.log(f"{self.what}: {done}/{self.total} {self.unit} ({pct:.0f}%), {rate:,.0f} {self.unit}/s, ETA {eta}")
+        speed = f"{rate:,.0f}" if rate >= 100 else f"{rate:.2g}"
+        steps = f", {rate * self.steps_per_unit:,.0f} env steps/s" if self.steps_per_unit else ""
+        self.log(f"{self.what}: {done}/{self.total} {self.unit} ({pct:.0f}%), {speed} {self.unit}/s{steps}, ETA {eta}")

@@ -103,7 +103,8 @@ def train_policy(
             gamma=config.ppo.gamma,
         )
     model = make_ppo(task, venv, config.ppo, seed)
-    model.learn(total_timesteps=config.timesteps, callback=progress_callback(f"PPO {task.name}", config.updates, log))
+    model.learn(total_timesteps=config.timesteps, callback=progress_callback(
+        f"PPO {task.name}", config.updates, log, steps_per_update=config.n_envs * config.ppo.n_steps))
     venv.close()
     return model
 
