@@ -18,14 +18,18 @@ skills span [-1.5, 1.5] (so some lie outside the training range).
     counted) until it is within 0.02 of what (a) reached after its epoch.
 
 The ratio of (a)'s epoch time to (b)'s time to that quality is printed and
-stored in ``benchmark.extra_info``. Wall times on a shared machine are noisy;
-both runs use the caller's torch thread count, and flush-to-zero is on for
-both (so the naive loop is not slowed by subnormal floats, which the fast
+stored in ``benchmark.extra_info``, in wall seconds and in process CPU seconds
+(the latter is less disturbed by other jobs on a shared machine; the load
+average is recorded too). (b) is also run in float32, the precision "auto"
+picks on CPUs without AMX. Both use the caller's torch thread count, and
+flush-to-zero is on for both (so the naive loop is not slowed by subnormal floats, which the fast
 trainer avoids by itself; see ``genil.reward.GRAD_FLOOR``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 
 import numpy as np
@@ -98,13 +102,16 @@ def world():
     torch.set_flush_denormal(False)
 
 
-def naive_epoch(world: World, config: RewardConfig, seed: int) -> tuple[torch.nn.Module, float]:
-    """The reference loop: one pair per step, same training pairs as ``train_reward`` with ``seed``."""
+def naive_epoch(world: World, config: RewardConfig, seed: int) -> tuple[torch.nn.Module, float, float]:
+    """The reference loop: one pair per step, same training pairs as ``train_reward`` with ``seed``.
+
+    Returns the net, the epoch's wall seconds and its process CPU seconds.
+    """
     train, _ = world.pairs.split(config.heldout_fraction, np.random.default_rng(seed))
     net = make_reward_net("mlp", (DIM,), None, config, seed)
     optimizer = torch.optim.Adam(net.parameters(), lr=NAIVE_LEARNING_RATE)
     trajectories = world.ranked.trajectories
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     for i in np.random.default_rng(seed).permutation(len(train)):
         (a, b), (start_a, start_b), length = train.trajectory[i], train.start[i], int(train.length[i])
         rows = np.concatenate(
@@ -116,60 +123,83 @@ def naive_epoch(world: World, config: RewardConfig, seed: int) -> tuple[torch.nn
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    return net, time.perf_counter() - started
+    return net, time.perf_counter() - started, time.process_time() - cpu_started
 
 
 def fast_until(world: World, config: RewardConfig, target: float, seed: int) -> dict:
     """``train_reward`` evaluated after every step; stops at ``target`` held-out Spearman."""
-    trace: list[tuple[int, float, float]] = []
+    trace: list[tuple[int, float, float, float]] = []
+    cpu = {"start": time.process_time(), "evaluating": 0.0}
 
     def callback(progress) -> bool:
+        paused = time.process_time()
         quality = world.spearman(progress.net)
-        trace.append((progress.step, progress.train_seconds, quality))
+        trace.append((progress.step, progress.train_seconds, quality, paused - cpu["start"] - cpu["evaluating"]))
+        cpu["evaluating"] += time.process_time() - paused
         return quality >= target
 
     model, report = train_reward(
         world.ranked, world.pairs, "mlp", (DIM,), None, config, np.random.default_rng(seed), callback=callback
     )
     reached = [t for t in trace if t[2] >= target]
-    step, seconds, quality = reached[0] if reached else (trace[-1][0], float("inf"), trace[-1][2])
-    return {"step": step, "seconds": seconds, "spearman": quality, "trace": trace, "report": report}
+    step, seconds, quality, cpu_seconds = reached[0] if reached else (trace[-1][0], np.inf, trace[-1][2], np.inf)
+    return {
+        "step": step,
+        "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
+        "spearman": quality,
+        "trace": trace,
+        "report": report,
+    }
 
 
 def test_time_to_equal_quality(benchmark, world):
     config = RewardConfig()  # the defaults are what users get
-    naive_net, naive_seconds = naive_epoch(world, config, SEED)
+    load_before = os.getloadavg()[0]
+    naive_net, naive_seconds, naive_cpu = naive_epoch(world, config, SEED)
     naive_quality = world.spearman(naive_net)
     target = naive_quality - TOLERANCE
-    chase = RewardConfig(**{**config.to_dict(), "epochs": 20})  # room to get there; it stops at the target
+    chase = dataclasses.replace(config, epochs=20)  # room to get there; it stops at the target
     result = benchmark.pedantic(lambda: fast_until(world, chase, target, SEED), rounds=1, iterations=1)
-    ratio = naive_seconds / result["seconds"]
+    # the same in float32, for CPUs without AMX (where "auto" means float32)
+    fp32 = fast_until(world, dataclasses.replace(chase, precision="float32"), target, SEED)
     steps_per_epoch = int(np.ceil(result["report"].n_train_pairs / config.batch_pairs))
     info = {
         "naive_epoch_seconds": round(naive_seconds, 2),
         "naive_pairs_per_second": round(result["report"].n_train_pairs / naive_seconds, 1),
         "naive_heldout_spearman": round(naive_quality, 4),
+        "precision": result["report"].precision,
         "fast_seconds_to_quality": round(result["seconds"], 3),
         "fast_steps_to_quality": result["step"],
         "fast_epochs_to_quality": round(result["step"] / steps_per_epoch, 2),
         "fast_heldout_spearman": round(result["spearman"], 4),
-        "time_to_equal_quality_ratio": round(ratio, 1),
+        "time_to_equal_quality_ratio": round(naive_seconds / result["seconds"], 1),
+        "cpu_time_ratio": round(naive_cpu / result["cpu_seconds"], 1),
+        "float32_seconds_to_quality": round(fp32["seconds"], 3),
+        "float32_steps_to_quality": fp32["step"],
+        "float32_time_to_equal_quality_ratio": round(naive_seconds / fp32["seconds"], 1),
+        "float32_cpu_time_ratio": round(naive_cpu / fp32["cpu_seconds"], 1),
+        "naive_epoch_cpu_seconds": round(naive_cpu, 2),
         "batch_pairs": config.batch_pairs,
         "learning_rate": config.learning_rate,
         "torch_threads": torch.get_num_threads(),
+        "load_average_before_after": (round(load_before, 2), round(os.getloadavg()[0], 2)),
     }
     benchmark.extra_info.update(info)
     print("\nreward time-to-equal-quality:", info)
-    print("fast trace (step, train s, spearman):", [(s, round(t, 2), round(q, 3)) for s, t, q in result["trace"]])
+    print("fast trace (step, train s, spearman):", [(s, round(t, 2), round(q, 3)) for s, t, q, _ in result["trace"]])
     assert np.isfinite(result["seconds"]), f"fast trainer never reached {target:.3f}: {info}"
-    assert ratio >= 10, info  # target is >= 20x; 10x guards against regressions on a noisy shared CPU
+    # target >= 20x; the guard is looser because wall times on a shared CPU are noisy
+    assert info["time_to_equal_quality_ratio"] >= 10, info
 
 
 def test_one_fast_epoch(benchmark, world):
-    config = RewardConfig()
+    config = RewardConfig(epochs=1)
     seeds = iter(range(10**6))
     model, report = benchmark.pedantic(
-        lambda: train_reward(world.ranked, world.pairs, "mlp", (DIM,), None, config, np.random.default_rng(next(seeds))),
+        lambda: train_reward(
+            world.ranked, world.pairs, "mlp", (DIM,), None, config, np.random.default_rng(next(seeds))
+        ),
         rounds=3,
         iterations=1,
     )

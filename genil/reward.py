@@ -120,7 +120,9 @@ class RewardConfig:
     step ~3.5x and the CNN step ~1.4x faster. ``"auto"`` picks bfloat16 where
     the CPU has AMX tiles and float32 elsewhere (the choice is recorded in
     :attr:`TrainingReport.precision`). Prediction (``per_step_rewards``,
-    ``predict_returns``, held-out accuracy) is always float32.
+    ``predict_returns``, held-out accuracy) is always float32. The default is
+    ``"float32"``: a config then gives the same numbers on every CPU, which
+    ``"auto"`` does not promise (it depends on the machine).
     """
 
     hidden_size: int = 256
@@ -132,7 +134,7 @@ class RewardConfig:
     ensemble_size: int = 1
     heldout_fraction: float = 0.1
     max_states_per_batch: int | None = None
-    precision: str = "auto"
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_pairs", "ensemble_size"):
@@ -154,7 +156,8 @@ class RewardConfig:
             f"must be in [0, 1), got {self.heldout_fraction!r}",
         )
         require(
-            self.max_states_per_batch is None or (_is_int(self.max_states_per_batch) and self.max_states_per_batch >= 1),
+            self.max_states_per_batch is None
+            or (_is_int(self.max_states_per_batch) and self.max_states_per_batch >= 1),
             "reward.max_states_per_batch",
             f"must be None (per-net default) or an integer >= 1, got {self.max_states_per_batch!r}",
         )
@@ -281,7 +284,9 @@ class CnnReward(nn.Module):
         return self.out(x).squeeze(-1)
 
 
-def _check_net_args(kind: str, obs_shape: Sequence[int], mask: np.ndarray | None) -> tuple[tuple[int, ...], np.ndarray | None]:
+def _check_net_args(
+    kind: str, obs_shape: Sequence[int], mask: np.ndarray | None
+) -> tuple[tuple[int, ...], np.ndarray | None]:
     _check_kind(kind)
     shape = tuple(int(s) for s in obs_shape)
     require(all(s >= 1 for s in shape), "reward.obs_shape", f"must have positive sizes, got {shape}")
@@ -289,7 +294,11 @@ def _check_net_args(kind: str, obs_shape: Sequence[int], mask: np.ndarray | None
         require(len(shape) == 1, "reward.obs_shape", f"must be (obs_dim,) for the mlp reward net, got {shape}")
         require(mask is None, "reward.mask", "must be None for the mlp reward net (masks are for Atari frames)")
         return shape, None
-    require(len(shape) == 3, "reward.obs_shape", f"must be (H, W, C) channel-last frames for the cnn reward net, got {shape}")
+    require(
+        len(shape) == 3,
+        "reward.obs_shape",
+        f"must be (H, W, C) channel-last frames for the cnn reward net, got {shape}",
+    )
     require(mask is not None, "reward.mask", "is required for the cnn reward net: pass Task.frame_mask()")
     mask_arr = np.asarray(mask, dtype=np.float32)
     require(
@@ -434,12 +443,12 @@ class RewardModel(nn.Module):
             mask = payload["mask"]
             config = RewardConfig.from_dict(payload["config"])
             members = [
-                make_reward_net(payload["kind"], payload["obs_shape"], None if mask is None else mask.numpy(), config, 0)
+                make_reward_net(
+                    payload["kind"], payload["obs_shape"], None if mask is None else mask.numpy(), config, 0
+                )
                 for _ in range(int(payload["n_members"]))
             ]
-            model = cls(
-                payload["kind"], payload["obs_shape"], None if mask is None else mask.numpy(), config, members
-            )
+            model = cls(payload["kind"], payload["obs_shape"], None if mask is None else mask.numpy(), config, members)
             model.load_state_dict(payload["state_dict"])
         except (KeyError, TypeError, ValueError, RuntimeError, ConfigError) as error:
             raise DataError(f"reward model file {path} is inconsistent ({error}); {fix}") from None
@@ -493,7 +502,9 @@ def _unique_states(ranked, pairs, which: np.ndarray):
     return unique, torch.from_numpy(inverse), torch.from_numpy(np.asarray(segment_ids, dtype=np.int64))
 
 
-def _segment_returns(r_unique: torch.Tensor, inverse: torch.Tensor, segments: torch.Tensor, n_pairs: int) -> torch.Tensor:
+def _segment_returns(
+    r_unique: torch.Tensor, inverse: torch.Tensor, segments: torch.Tensor, n_pairs: int
+) -> torch.Tensor:
     returns = torch.zeros(2 * n_pairs, dtype=r_unique.dtype)
     return returns.index_add(0, segments, r_unique[inverse]).view(n_pairs, 2)
 
@@ -700,9 +711,14 @@ def train_reward(
             f"ranked set states have shape {tuple(pool.shape[1:])} but the reward net expects {shape}; "
             "pass the task's observation shape"
         )
+    if np.issubdtype(pool.dtype, np.floating) and not np.isfinite(pool).all():
+        bad_row = int(np.argwhere(~np.isfinite(pool.reshape(len(pool), -1)))[0, 0])
+        raise DataError(f"ranked set state {bad_row} is NaN or infinite; clean the demonstrations first")
     n_total = len(pairs.label)
     if n_total == 0:
-        raise DataError("no snippet pairs to train the reward on; sample more pairs (ranking.n_pairs) or rank more trajectories")
+        raise DataError(
+            "no snippet pairs to train the reward on; sample more pairs (ranking.n_pairs) or rank more trajectories"
+        )
     max_states = config.max_states(model_kind)
     precision = config.resolved_precision()
     if config.heldout_fraction > 0:
@@ -739,6 +755,11 @@ def train_reward(
                 batch = order[start : start + config.batch_pairs]
                 optimizer.zero_grad(set_to_none=True)
                 stats = accumulate_pair_gradients(net, ranked, train_pairs, batch, max_states, precision)
+                if not math.isfinite(stats.loss):
+                    raise ConfigError(
+                        f"reward.learning_rate {config.learning_rate} made training diverge (loss {stats.loss} at "
+                        f"member {member + 1} step {step + 1}); lower it"
+                    )
                 optimizer.step()
                 step += 1
                 steps += 1
@@ -750,8 +771,13 @@ def train_reward(
                 if callback is not None:
                     pause = time.perf_counter()
                     progress = TrainingProgress(
-                        member, epoch, step, seen, stats.loss,
-                        train_seconds + pause - epoch_start - paused, net,
+                        member,
+                        epoch,
+                        step,
+                        seen,
+                        stats.loss,
+                        train_seconds + pause - epoch_start - paused,
+                        net,
                     )
                     stop = bool(callback(progress))
                     paused += time.perf_counter() - pause
@@ -763,8 +789,15 @@ def train_reward(
             heldout_acc = pair_accuracy(net, ranked, heldout_pairs, max_states) if n_heldout else float("nan")
             net.train()
             record = EpochRecord(
-                member, epoch, steps, loss_sum / max(seen, 1), correct / max(seen, 1), heldout_acc,
-                seconds, forwarded, snippet_states,
+                member,
+                epoch,
+                steps,
+                loss_sum / max(seen, 1),
+                correct / max(seen, 1),
+                heldout_acc,
+                seconds,
+                forwarded,
+                snippet_states,
             )
             records.append(record)
             say(

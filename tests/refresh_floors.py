@@ -7,7 +7,7 @@ Never run by the test suite. Usage, from the repository root::
     python tests/refresh_floors.py --seeds 10 --sd-multiplier 3
     python tests/refresh_floors.py --regenerate-fixtures [--write]
                                                    # re-record tests/data/*.npz with `python -m genil demos`,
-                                                   # compare checksums, and (with --write) replace them and
+                                                   # compare contents, and (with --write) replace changed ones and
                                                    # tests/data/manifest.json; refresh the floors afterwards
 
 For every (task, method) in the floors file (or ``--tasks`` x ``--methods``)
@@ -221,6 +221,26 @@ def manifest_entry(task: str, path: Path, command: str, generated_by: str) -> di
     }
 
 
+def same_content(a: Path, b: Path) -> bool:
+    """Whether two demo files hold the same arrays and header, ignoring ``metadata.seconds`` (recording time).
+
+    (The bytes, hence the sha256, differ between recordings only through that field.)
+    """
+    with np.load(a) as x, np.load(b) as y:
+        if set(x.files) != set(y.files):
+            return False
+        for name in x.files:
+            if name == "header":
+                hx, hy = (json.loads(h["header"].tobytes()) for h in (x, y))
+                for h in (hx, hy):
+                    h.get("metadata", {}).pop("seconds", None)
+                if hx != hy:
+                    return False
+            elif not np.array_equal(x[name], y[name]):
+                return False
+    return True
+
+
 def regenerate_fixtures(tasks, write: bool, log) -> int:
     """Record each task's demos afresh in a temporary cache; compare with (and optionally replace) the fixtures."""
     old = guard.manifest() if guard.MANIFEST.is_file() else {"fixtures": {}}
@@ -234,11 +254,12 @@ def regenerate_fixtures(tasks, write: bool, log) -> int:
                             "--cache-dir", str(Path(tmp) / "cache"), "--quiet"], check=True, cwd=ROOT)
             made = next((Path(tmp) / "cache" / "demos" / task).glob("*/demos.npz"))
             entry = manifest_entry(task, made, command, code_version())
-            before = fixtures.get(task, {}).get("sha256")
-            same = before == entry["sha256"]
+            committed = guard.DATA_DIR / f"{task}_{guard.PRESET}_demos.npz"
+            same = committed.is_file() and same_content(made, committed)
             changed += not same
-            print(f"{task}: sha256 {entry['sha256'][:16]}… ({entry['bytes']} bytes) — "
-                  + ("identical to the committed fixture" if same else f"differs from committed {str(before)[:16]}…"))
+            print(f"{task}: recorded {entry['sha256'][:16]}… ({entry['bytes']} bytes) — "
+                  + ("same arrays and header as the committed fixture (only the recording time differs); kept"
+                     if same else "DIFFERS from the committed fixture"))
             if write and not same:
                 target = guard.DATA_DIR / f"{task}_{guard.PRESET}_demos.npz"
                 atomic_write(target, lambda t, made=made: shutil.copyfile(made, t))

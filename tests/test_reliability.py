@@ -94,10 +94,17 @@ def _env() -> dict[str, str]:
 def spawn(argv: list[str], log_dir: Path) -> subprocess.Popen:
     """``python -m genil ARGV`` in a new process (output to files, so no pipe can fill up)."""
     log_dir.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen(
+    process = subprocess.Popen(
         [sys.executable, "-m", "genil", *argv], cwd=ROOT, env=_env(),
         stdout=open(log_dir / "stdout", "w"), stderr=open(log_dir / "stderr", "w"),
     )
+    process.log_dir = log_dir  # type: ignore[attr-defined]
+    return process
+
+
+def _stderr_tail(process: subprocess.Popen) -> str:
+    log_dir = getattr(process, "log_dir", None)
+    return "" if log_dir is None else "\nstderr:\n" + (log_dir / "stderr").read_text()[-3000:]
 
 
 def finish(*runs: tuple[list[str], Path], timeout: float = 600.0) -> None:
@@ -106,9 +113,9 @@ def finish(*runs: tuple[list[str], Path], timeout: float = 600.0) -> None:
     Reruns and reference runs are fresh processes, as after a real kill (and so that nothing this
     long-lived test process did earlier can touch their numbers).
     """
-    processes = [(spawn(argv, log_dir), log_dir) for argv, log_dir in runs]
-    for process, log_dir in processes:
-        assert process.wait(timeout=timeout) == 0, (log_dir / "stderr").read_text()[-3000:]
+    processes = [spawn(argv, log_dir) for argv, log_dir in runs]
+    for process in processes:
+        assert process.wait(timeout=timeout) == 0, f"{process.args} exited {process.returncode}" + _stderr_tail(process)
 
 
 def kill_when(process: subprocess.Popen, ready: Callable[[], bool], what: str, timeout: float = 120.0) -> None:
@@ -116,10 +123,12 @@ def kill_when(process: subprocess.Popen, ready: Callable[[], bool], what: str, t
     deadline = time.monotonic() + timeout
     while not ready():
         if process.poll() is not None:
-            pytest.fail(f"the process ended (exit {process.returncode}) before {what}; it could not be killed there")
+            pytest.fail(f"the process ended (exit {process.returncode}) before {what}; it could not be killed there"
+                        + _stderr_tail(process))
         if time.monotonic() > deadline:
             process.kill()
-            pytest.fail(f"timed out waiting for {what}")
+            process.wait()
+            pytest.fail(f"timed out waiting for {what}" + _stderr_tail(process))
         time.sleep(0.002)
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
@@ -175,7 +184,7 @@ def test_sigkill_during_reward_learning_then_rerun_equals_an_uninterrupted_run(t
     process = spawn(argv, tmp_path / "proc")
     kill_when(process, file_contains(directory / "log.txt", r"epoch 1/8\b"), "the first reward epoch finished")
     log = (directory / "log.txt").read_text()
-    assert "epoch 8/8" not in log, "killed too late: the fit had finished"
+    assert "epoch 8/8" not in log, f"killed too late: the fit had finished\n{log}"
     assert not (directory / "fit.json").exists() and not (directory / "reward.pt").exists()
     assert not table_path(killed.results, "smoke").exists(), "no rows before the run finished"
     check_no_corrupt_files(killed.cache, killed.results)
@@ -302,7 +311,8 @@ def test_same_seed_same_rows_in_two_fresh_processes(tmp_path):
     theirs = RewardModel.load(next(second.cache.rglob("reward.pt"))).state_dict()
     for name, tensor in RewardModel.load(next(first.cache.rglob("reward.pt"))).state_dict().items():
         assert torch.equal(tensor, theirs[name]), name
-    finish((other.argv(*args[:-1], "4"), tmp_path / "p3"))
+    execute(RunSpec(TASK, "genil", 4, "smoke"), "extrapolation", results_dir=other.results, cache_dir=other.cache,
+            quiet=True)
     assert not np.array_equal(other.points()["predicted_return"], first.points()["predicted_return"]), "seeds matter"
 
 

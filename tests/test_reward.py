@@ -62,7 +62,9 @@ def two_cluster_set(seed: int = 0, n_traj: int = 8, length: int = 200):
 @pytest.fixture(scope="module")
 def clusters():
     ranked, mu = two_cluster_set()
-    pairs = sample_snippet_pairs(ranked, SnippetConfig(n_pairs=600, min_length=10, max_length=40), np.random.default_rng(1))
+    pairs = sample_snippet_pairs(
+        ranked, SnippetConfig(n_pairs=600, min_length=10, max_length=40), np.random.default_rng(1)
+    )
     return ranked, pairs, mu
 
 
@@ -141,8 +143,8 @@ def test_net_init_is_seeded_locally_and_leaves_the_global_rng_alone():
     b = make_reward_net("mlp", (DIM,), None, RewardConfig(hidden_size=8), seed=5)
     c = make_reward_net("mlp", (DIM,), None, RewardConfig(hidden_size=8), seed=6)
     assert torch.equal(torch.random.get_rng_state(), before)
-    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
-    assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values()))
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True))
+    assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), c.state_dict().values(), strict=True))
 
 
 def test_mlp_architecture_is_three_hidden_layers_of_256():
@@ -227,7 +229,9 @@ def test_bfloat16_step_is_close_to_float32(clusters, kind):
         shape, mask, which = (DIM,), None, np.arange(64)
     else:
         ranked = frame_set(n_traj=3, length=30)
-        pairs = sample_snippet_pairs(ranked, SnippetConfig(n_pairs=6, min_length=4, max_length=9), np.random.default_rng(0))
+        pairs = sample_snippet_pairs(
+            ranked, SnippetConfig(n_pairs=6, min_length=4, max_length=9), np.random.default_rng(0)
+        )
         shape, mask, which = (84, 84, 4), atari_mask(), np.arange(6)
     net = make_reward_net(kind, shape, mask, RewardConfig(hidden_size=64), seed=0)
     exact = accumulate_pair_gradients(net, ranked, pairs, which, 10_000, "float32")
@@ -333,7 +337,9 @@ def test_callback_can_stop_training_early(clusters):
         return progress.step == 2
 
     config = small_mlp_config(ensemble_size=2, epochs=2)
-    model, report = train_reward(ranked, pairs, "mlp", (DIM,), None, config, np.random.default_rng(0), callback=callback)
+    model, report = train_reward(
+        ranked, pairs, "mlp", (DIM,), None, config, np.random.default_rng(0), callback=callback
+    )
     assert seen == [(0, 1, 32), (0, 2, 64), (1, 1, 32), (1, 2, 64)]
     assert [r.steps for r in report.records] == [2, 2]
     assert len(model.members) == 2
@@ -452,7 +458,13 @@ def test_save_replaces_atomically(tmp_path):
     path = tmp_path / "reward.pt"
     first = RewardModel("mlp", (DIM,), None, RewardConfig(hidden_size=16))
     first.save(path)
-    second = RewardModel("mlp", (DIM,), None, RewardConfig(hidden_size=16), [make_reward_net("mlp", (DIM,), None, RewardConfig(hidden_size=16), 99)])
+    second = RewardModel(
+        "mlp",
+        (DIM,),
+        None,
+        RewardConfig(hidden_size=16),
+        [make_reward_net("mlp", (DIM,), None, RewardConfig(hidden_size=16), 99)],
+    )
     second.save(path)
     probe = np.ones((2, DIM), np.float32)
     np.testing.assert_array_equal(RewardModel.load(path).per_step_rewards(probe), second.per_step_rewards(probe))
@@ -542,9 +554,35 @@ def test_one_atari_training_step_stays_under_2gb(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, cwd=REPO, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    line = next(l for l in done.stdout.splitlines() if l.startswith("PEAK_MB"))
-    values = dict(zip(line.split()[::2], map(float, line.split()[1::2])))
+    line = next(row for row in done.stdout.splitlines() if row.startswith("PEAK_MB"))
+    values = dict(zip(line.split()[::2], map(float, line.split()[1::2]), strict=True))
     print(line)
     assert values["PEAK_MB"] < 2048, line
     # each distinct frame of the batch went through the net once (twice with chunking), never per snippet
     assert values["FORWARDED"] <= 14_000 < values["SNIPPET_STATES"]
+
+
+def test_non_finite_states_and_divergence_are_reported(clusters):
+    ranked, pairs, _ = clusters
+    poisoned = ranked.pool.copy()
+    poisoned[17, 2] = np.nan
+    with pytest.raises(DataError, match="state 17 is NaN"):
+        train_reward(
+            RankedSet(poisoned, ranked.trajectories),
+            pairs,
+            "mlp",
+            (DIM,),
+            None,
+            small_mlp_config(),
+            np.random.default_rng(0),
+        )
+    with pytest.raises(ConfigError, match="reward.learning_rate"):
+        train_reward(
+            ranked,
+            pairs,
+            "mlp",
+            (DIM,),
+            None,
+            small_mlp_config(learning_rate=1e35, precision="float32"),
+            np.random.default_rng(0),
+        )

@@ -37,7 +37,8 @@ def test_atari_frame_skip_is_four_not_sixteen():
     assert ale.getEpisodeFrameNumber() - before == ATARI_FRAME_SKIP
     spec = env.unwrapped.spec
     assert spec.kwargs["frameskip"] == 1
-    assert env.unwrapped._repeat_action_probability == pytest.approx(0.25)
+    assert spec.kwargs["repeat_action_probability"] == pytest.approx(0.25)
+    assert ale.getFloat("repeat_action_probability") == pytest.approx(0.25)
     env.close()
 
 
