@@ -35,7 +35,7 @@ import torch
 
 from genil.config import preset
 from genil.reward import RewardConfig, RewardModel
-from genil.rl import LearnedRewardVecEnv, train_policy
+from genil.rl import LearnedRewardVecEnv, batched_reward, train_policy
 from genil.tasks import get_task
 
 TASK = "halfcheetah"
@@ -64,7 +64,7 @@ def test_ppo_learned_reward_vs_true_reward_env_steps_per_second(benchmark, n_env
     torch.set_num_threads(1)
     task = get_task(TASK)
     config = _policy_config(n_envs)
-    reward_fn = _reward_model(task.observation_shape).per_step_rewards
+    reward_fn = batched_reward(_reward_model(task.observation_shape))
     warm = _policy_config(n_envs, steps=1)
     _ppo_fps(task, warm, None), _ppo_fps(task, warm, reward_fn)  # one-time costs (imports, MuJoCo, torch) out
 
@@ -117,7 +117,7 @@ def test_raw_vecenv_stepping_with_and_without_the_learned_reward(benchmark):
     learned_fps: list[float] = []
 
     def learned() -> None:
-        venv = LearnedRewardVecEnv(task.make_vec_env(1, seed=0), model.per_step_rewards)
+        venv = LearnedRewardVecEnv(task.make_vec_env(1, seed=0), batched_reward(model))
         learned_fps.append(_step_fps(venv, n_steps, np.random.default_rng(0)))
         venv.close()
 

@@ -21,8 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from torch import nn
 
 from genil.config import PolicyConfig
 from genil.demos import make_ppo, progress_callback
@@ -31,6 +31,42 @@ from genil.tasks import Task
 
 RewardFn = Callable[[np.ndarray], np.ndarray]
 Act = Callable[[np.ndarray], np.ndarray]
+
+
+def batched_reward(model) -> RewardFn:
+    """A :class:`~genil.reward.RewardModel` as a VecEnv-step reward: (n_envs, *obs_shape) -> (n_envs,).
+
+    For MLP rewards the layers' weights are copied into numpy once and the
+    ensemble mean is a handful of matmuls: with one or a few states per call,
+    torch's module dispatch would cost more than the environment step. Other
+    nets use ``model.per_step_rewards``. Both give the ensemble MEAN (tested
+    equal to float32 precision).
+    """
+    if model.kind != "mlp":
+        return model.per_step_rewards
+    members = []
+    for member in model.members:
+        linear = [layer for layer in member.net if isinstance(layer, nn.Linear)]
+        members.append([
+            (layer.weight.detach().numpy().T.copy(), None if layer.bias is None else layer.bias.detach().numpy().copy())
+            for layer in linear
+        ])
+
+    def reward(states: np.ndarray) -> np.ndarray:
+        inputs = np.asarray(states, dtype=np.float32).reshape(len(states), -1)
+        total = np.zeros(len(states), dtype=np.float32)
+        for layers in members:
+            x = inputs
+            for depth, (weight, bias) in enumerate(layers):
+                x = x @ weight
+                if bias is not None:
+                    x += bias
+                if depth < len(layers) - 1:
+                    np.maximum(x, 0.0, out=x)
+            total += x[:, 0]
+        return total / len(members)
+
+    return reward
 
 
 class LearnedRewardVecEnv(VecEnvWrapper):
@@ -52,7 +88,9 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.normalize = normalize
         self.gamma = gamma
         self.epsilon = epsilon
-        self.return_rms = RunningMeanStd(shape=())
+        # Running count / mean / M2 of the discounted learned return (Welford, as plain floats:
+        # numpy reductions on an array of one or a few values cost more than the env step).
+        self.return_count, self.return_mean, self.return_m2 = 0, 0.0, 0.0
         self.discounted_return = np.zeros(venv.num_envs)
         self._actions: np.ndarray | None = None
 
@@ -79,8 +117,12 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             info["true_reward"] = float(value)
         if self.normalize:
             self.discounted_return = self.discounted_return * self.gamma + reward
-            self.return_rms.update(self.discounted_return)
-            reward = reward / np.sqrt(self.return_rms.var + self.epsilon)
+            for value in self.discounted_return.tolist():
+                self.return_count += 1
+                delta = value - self.return_mean
+                self.return_mean += delta / self.return_count
+                self.return_m2 += delta * (value - self.return_mean)
+            reward = reward / np.sqrt(self.return_m2 / self.return_count + self.epsilon)
             self.discounted_return[dones] = 0.0
         return obs, reward.astype(np.float32), dones, infos
 

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 
 from genil.rl import LearnedRewardVecEnv, evaluate
 from genil.tasks import get_task
@@ -56,3 +57,15 @@ def test_evaluate_reports_the_sum_of_true_rewards():
     assert evaluation.returns.shape == (2,) and (evaluation.lengths <= 30).all()
     # Hopper's reward is ~1 alive bonus per step: the return is close to the episode length, not a position.
     assert np.all(np.abs(evaluation.returns - evaluation.lengths) < 0.5 * evaluation.lengths)
+
+
+@pytest.mark.parametrize("ensemble_size", [1, 3])
+def test_batched_reward_is_the_ensemble_mean(ensemble_size):
+    from genil.reward import RewardConfig, RewardModel
+    from genil.rl import batched_reward
+
+    model = RewardModel("mlp", (17,), None, RewardConfig(hidden_size=32, ensemble_size=ensemble_size))
+    states = np.random.default_rng(0).normal(size=(6, 17))
+    members = np.stack([model.members[k](torch.as_tensor(states, dtype=torch.float32)).detach().numpy()
+                        for k in range(ensemble_size)])
+    np.testing.assert_allclose(batched_reward(model)(states), members.mean(axis=0), rtol=1e-5, atol=1e-6)
