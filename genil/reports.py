@@ -198,6 +198,8 @@ def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int) -> str:
         by_task = {t: mine.loc[mine["task"] == t, "value"].to_numpy(np.float64) for t in tasks}
         estimate, low, high = stratified_bootstrap_ci(by_task, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
                                                       seed=make_rng("leaderboard", seed, preset, AGGREGATE, method))
+        if min(len(x) for x in by_task.values()) < 2:  # one seed on a task says nothing about its variability
+            low = high = np.nan
         entries.append((estimate, method, low, high, len(mine)))
     entries.sort(key=lambda e: -e[0])
     rows = [[str(i + 1), f"`{m}`", fmt(e, 3), _ci(lo, hi), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
