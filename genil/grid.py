@@ -124,13 +124,24 @@ def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage
     sampler = optuna.samplers.GridSampler({"cell": sorted(cells)}, seed=0)
     study = open_study(storage, study_name, sampler=sampler, direction="maximize")
     check_writable(options.results_dir, "results directory")
-    prepare_demos(specs, options)
     done = 0
+
+    def finished() -> set[str]:
+        states = (optuna.trial.TrialState.COMPLETE,)
+        return {t.params["cell"] for t in study.get_trials(deepcopy=False, states=states) if "cell" in t.params}
+
+    if finished() >= set(cells):
+        return 0
+    prepare_demos(specs, options)
 
     def objective(trial: optuna.Trial) -> float:
         nonlocal done
-        spec = cells[trial.suggest_categorical("cell", sorted(cells))]
-        result = _execute(spec, options)
+        label = trial.suggest_categorical("cell", sorted(cells))
+        if label in finished():
+            # An exhausted GridSampler hands out a finished cell again: nothing to run.
+            study.stop()
+            raise optuna.TrialPruned(f"{label} was already run by another trial")
+        result = _execute(cells[label], options)
         done += 1
         return float(len(result.rows))
 

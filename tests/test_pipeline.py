@@ -119,3 +119,20 @@ def test_normalised_score_compares_over_the_evaluation_horizon(halfcheetah_demos
     assert demo_returns(halfcheetah_demos, None) == (bad.episode_return, good.episode_return)
     short_bad, short_good = demo_returns(halfcheetah_demos, 200)
     assert short_bad == pytest.approx(bad.rewards[:200].sum()) and short_good == pytest.approx(good.rewards[:200].sum())
+
+
+def test_distributed_grid_pulls_every_cell_once_from_a_shared_study(halfcheetah_demos, cache_dir, tmp_path):
+    import optuna
+
+    from genil.grid import run_grid_distributed
+    from genil.studies import resolve_storage
+
+    specs = expand(["halfcheetah"], ["trex", "bc"], [0, 1], "smoke")
+    options = GridOptions(stage="extrapolation", results_dir=tmp_path / "results", cache_dir=cache_dir, quiet=True)
+    storage = f"journal:{tmp_path / 'grid.log'}"
+    assert run_grid_distributed(specs, options, storage, "grid") == 4
+    assert run_grid_distributed(specs, options, storage, "grid") == 0, "a second worker finds the grid exhausted"
+    study = optuna.load_study(study_name="grid", storage=resolve_storage(storage))
+    cells = sorted(t.params["cell"] for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE)
+    assert cells == sorted(spec.label() for spec in specs)
+    assert set(load_runs(tmp_path / "results", "smoke")["method"]) == {"trex"}, "BC has no extrapolation rows"
