@@ -34,8 +34,14 @@ Speed and memory
     the whole batch (splitting the batch into sub-batches of pairs would lose
     it).
 
-On CPUs with AMX, training runs in bf16 autocast (``RewardConfig.precision``;
-fp32 weights, optimiser, sums and loss), ~3.5x faster for the MLP.
+    In both cases the loss gradient is formed on the (B, 2) snippet returns
+    and pushed back to the unique states by one ``index_add`` (no autograd
+    graph over the S snippet states), then through the net with
+    ``r_unique.backward(weights)``.
+
+``RewardConfig(precision="bfloat16")`` (or ``"auto"`` on CPUs with AMX) trains
+in bf16 autocast, fp32 weights, optimiser, sums and loss: ~3.5x faster MLP
+steps. The default is float32 (the same numbers on every CPU).
 
 Torch threads are whatever the caller set; nothing here changes them, nor the
 global torch RNG (net initialisation is seeded inside ``torch.random.fork_rng``).
@@ -112,10 +118,11 @@ class RewardConfig:
     snippet states, a batch of 256 ~13 500 in 100 000, so large batches are
     nearly free per step. GenIL's pool is smaller still (offspring reuse the
     demos' states). Defaults (256 pairs, lr 2e-3, 3 epochs) were chosen on
-    ``benchmarks/test_bench_reward.py``: they reach the held-out quality of
-    T-REX's one-pair-per-step loop after 1-2 epochs (22-34 steps; lr 1e-3
-    needs ~20 % more steps, 3e-3 was less stable), and train a small
-    T-REX CNN stably on synthetic frames.
+    the synthetic task of ``benchmarks/test_bench_reward.py`` (8 data seeds):
+    they reach the held-out quality of T-REX's one-pair-per-step loop (lr
+    1e-4, one epoch) in about one epoch (median 7-8 steps to Spearman 0.93;
+    lr 1e-3 or 128 pairs need ~30 % more steps, larger batches or lr 3e-3+
+    no fewer), and train a small T-REX CNN stably on synthetic frames.
     ``ensemble_size``: independent members (own init, own shuffling); the
     model's reward is their mean.
     ``heldout_fraction``: pairs held out to report pair accuracy (0 disables).

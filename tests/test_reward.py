@@ -153,6 +153,8 @@ def test_mlp_architecture_is_three_hidden_layers_of_256():
     assert [(m.in_features, m.out_features) for m in linears] == [(17, 256), (256, 256), (256, 256), (256, 1)]
     assert sum(isinstance(m, torch.nn.ReLU) for m in net.modules()) == 3
     assert linears[-1].bias is None  # a constant reward offset is not identifiable from pairs
+    with torch.no_grad():  # small output init: a 300-step snippet's initial return is O(0.1), not O(10)
+        assert float(net(torch.randn(300, 17)).sum().abs()) < 1.0
 
 
 def test_cnn_architecture_matches_trex_atari_net():
@@ -246,11 +248,14 @@ def test_bfloat16_step_is_close_to_float32(clusters, kind):
 
 def test_auto_precision_is_resolved_and_reported(clusters):
     ranked, pairs, _ = clusters
+    from genil.reward import cpu_has_amx
+
+    assert RewardConfig().precision == "float32"  # the default: the same numbers on every CPU
+    auto = small_mlp_config(epochs=1, precision="auto")
+    assert auto.resolved_precision() == ("bfloat16" if cpu_has_amx() else "float32")
+    _, report = train_reward(ranked, pairs, "mlp", (DIM,), None, auto, np.random.default_rng(0))
+    assert report.precision == auto.resolved_precision()
     _, report = train_reward(ranked, pairs, "mlp", (DIM,), None, small_mlp_config(epochs=1), np.random.default_rng(0))
-    assert report.precision == RewardConfig().resolved_precision() in ("float32", "bfloat16")
-    _, report = train_reward(
-        ranked, pairs, "mlp", (DIM,), None, small_mlp_config(epochs=1, precision="float32"), np.random.default_rng(0)
-    )
     assert report.precision == "float32"
 
 
