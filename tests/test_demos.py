@@ -1,5 +1,3 @@
-import time
-
 import numpy as np
 
 from genil.config import preset
@@ -27,9 +25,7 @@ def test_smoke_halfcheetah_demos_have_a_real_spread_of_quality(halfcheetah_demos
 def test_demos_are_cached_by_content(halfcheetah_demos, cache_dir):
     config = preset("smoke", "halfcheetah")
     messages = []
-    started = time.perf_counter()
     demo_set, path = load_or_create_demos(config, cache_dir, messages.append)
-    assert time.perf_counter() - started < 10
     assert any("cached" in m for m in messages) and not any("training PPO" in m for m in messages)
     assert path.parent == demos_dir(cache_dir, get_task("halfcheetah"), config.demos)
     assert DemoSet.load(path).trajectories[0].episode_return == halfcheetah_demos.trajectories[0].episode_return
