@@ -111,8 +111,12 @@ class DemoConfig:
         return tuple(range(0, self.updates + 1, self.checkpoint_every))
 
     @property
+    def steps_per_update(self) -> int:
+        return self.n_envs * self.ppo.n_steps
+
+    @property
     def timesteps(self) -> int:
-        return self.updates * self.n_envs * self.ppo.n_steps
+        return self.updates * self.steps_per_update
 
 
 @dataclass(frozen=True)
@@ -150,8 +154,12 @@ class PolicyConfig:
         )
 
     @property
+    def steps_per_update(self) -> int:
+        return self.n_envs * self.ppo.n_steps
+
+    @property
     def timesteps(self) -> int:
-        return self.updates * self.n_envs * self.ppo.n_steps
+        return self.updates * self.steps_per_update
 
 
 @dataclass(frozen=True)

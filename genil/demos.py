@@ -118,7 +118,7 @@ def train_demonstrator(task: Task, config: DemoConfig, directory: Path, log: Log
     started = time.perf_counter()
     save(0)
     model.learn(total_timesteps=config.timesteps, callback=progress_callback(
-        f"demonstrator {task.name}", config.updates, log, save, config.n_envs * config.ppo.n_steps))
+        f"demonstrator {task.name}", config.updates, log, save, config.steps_per_update))
     venv.close()
     log(f"demos {task.name}: trained in {time.perf_counter() - started:.0f}s")
     return paths

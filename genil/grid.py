@@ -28,7 +28,7 @@ from genil.demos import load_or_create_demos
 from genil.errors import GenilError
 from genil.methods import get_method
 from genil.progress import make_log
-from genil.runner import STAGES, RunResult, RunSpec, execute
+from genil.runner import RunResult, RunSpec, check_stage, execute
 from genil.store import check_writable
 from genil.tasks import get_task
 
@@ -43,8 +43,7 @@ class GridOptions:
     quiet: bool = False
 
     def __post_init__(self) -> None:
-        if self.stage not in STAGES:
-            raise GenilError(f"unknown stage {self.stage!r}; choose one of: {', '.join(STAGES)}")
+        check_stage(self.stage)  # fail before the grid starts, not at its first cell
 
 
 def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
@@ -90,10 +89,10 @@ def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> l
     check_writable(options.cache_dir, "cache directory")
     if jobs > 1:
         prepare_demos(specs, options)
+    if len(specs) == 1:  # a single run raises its own error, not a one-line failure list
+        return [_execute(specs[0], options)]
     results: list[RunResult] = []
     failures: list[str] = []
-    if len(specs) == 1:
-        return [_execute(specs[0], options)]
     if jobs <= 1:
         for spec in specs:
             try:

@@ -146,7 +146,7 @@ def train_policy(
         )
     model = make_ppo(task, venv, config.ppo, seed)
     model.learn(total_timesteps=config.timesteps, callback=progress_callback(
-        f"PPO {task.name}", config.updates, log, steps_per_update=config.n_envs * config.ppo.n_steps))
+        f"PPO {task.name}", config.updates, log, steps_per_update=config.steps_per_update))
     venv.close()
     return model
 

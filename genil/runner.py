@@ -44,6 +44,11 @@ from genil.store import content_hash, write_json, write_text
 from genil.tasks import get_task
 
 STAGES = ("extrapolation", "policy", "all")
+
+
+def check_stage(stage: str) -> None:
+    if stage not in STAGES:
+        raise GenilError(f"unknown stage {stage!r}; choose one of: {', '.join(STAGES)}")
 RUN_CODE_VERSION = 1
 PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "numpy", "optuna", "pandas", "scipy")
 
@@ -285,8 +290,7 @@ def execute(
     quiet: bool = False,
 ) -> RunResult:
     """Run (or resume, or skip) one run's stages and upsert its rows into the tidy tables."""
-    if stage not in STAGES:
-        raise GenilError(f"unknown stage {stage!r}; choose one of: {', '.join(STAGES)}")
+    check_stage(stage)
     config = spec.config()
     key = run_key(spec, config)
     directory = run_directory(cache_dir, spec, key)
