@@ -16,8 +16,9 @@ ratio; the benchmark's own timing is the learned-reward run, so
 default: a shared machine's load can swing a single run by more than 10 %).
 
 The second benchmark isolates the wrapper: raw VecEnv stepping with random
-actions, with and without the learned reward (no PPO), i.e. the worst case
-where nothing else hides the reward net's forward pass.
+actions, with and without the learned reward (no PPO; the reward is computed
+every 1,024 steps, as at the end of a PPO rollout), i.e. the worst case where
+nothing else hides the reward net's forward pass.
 
 Run: ``python -m pytest benchmarks/test_bench_rl.py --benchmark-only``.
 """
@@ -35,13 +36,14 @@ import torch
 
 from genil.config import preset
 from genil.reward import RewardConfig, RewardModel
-from genil.rl import LearnedRewardVecEnv, batched_reward, train_policy
+from genil.rl import LearnedRewardVecEnv, train_policy
 from genil.tasks import get_task
 
 TASK = "halfcheetah"
 STEPS = 8192  # env steps per PPO run (updates x n_envs x n_steps, n_steps = 1024)
 ROUNDS = 3
 TARGET = 0.9
+ROLLOUT_STEPS = 1024  # PPO's n_steps in the small preset: the raw-stepping benchmark relabels this often
 
 
 def _reward_model(obs_shape) -> RewardModel:
@@ -64,7 +66,7 @@ def test_ppo_learned_reward_vs_true_reward_env_steps_per_second(benchmark, n_env
     torch.set_num_threads(1)
     task = get_task(TASK)
     config = _policy_config(n_envs)
-    reward_fn = batched_reward(_reward_model(task.observation_shape))
+    reward_fn = _reward_model(task.observation_shape).per_step_rewards
     warm = _policy_config(n_envs, steps=1)
     _ppo_fps(task, warm, None), _ppo_fps(task, warm, reward_fn)  # one-time costs (imports, MuJoCo, torch) out
 
@@ -100,11 +102,17 @@ def test_ppo_learned_reward_vs_true_reward_env_steps_per_second(benchmark, n_env
 
 
 def _step_fps(venv, n_steps: int, rng: np.random.Generator) -> float:
+    """Env steps/s of stepping ``venv`` with random actions; a learned-reward env is relabelled every rollout."""
     venv.reset()
     actions = rng.uniform(-1, 1, size=(n_steps, venv.num_envs, *venv.action_space.shape)).astype(np.float32)
+    relabel = isinstance(venv, LearnedRewardVecEnv)
     started = time.perf_counter()
-    for action in actions:
+    for t, action in enumerate(actions, start=1):
         venv.step(action)
+        if relabel and t % ROLLOUT_STEPS == 0:
+            venv.pop_rewards()
+    if relabel:
+        venv.pop_rewards()
     return n_steps * venv.num_envs / (time.perf_counter() - started)
 
 
@@ -117,7 +125,7 @@ def test_raw_vecenv_stepping_with_and_without_the_learned_reward(benchmark):
     learned_fps: list[float] = []
 
     def learned() -> None:
-        venv = LearnedRewardVecEnv(task.make_vec_env(1, seed=0), batched_reward(model))
+        venv = LearnedRewardVecEnv(task.make_vec_env(1, seed=0), model.per_step_rewards)
         learned_fps.append(_step_fps(venv, n_steps, np.random.default_rng(0)))
         venv.close()
 

@@ -279,7 +279,7 @@ def _smoke(task: Task) -> dict[str, Any]:
 
 
 def _small(task: Task) -> dict[str, Any]:
-    """CPU reproduction: the MuJoCo rows in about an hour of 2 cores, Atari extrapolation."""
+    """CPU reproduction: the MuJoCo rows in under an hour of 2 cores, Atari extrapolation."""
     if task.domain == "mujoco":
         return dict(
             # ~205k demonstrator steps (~2 min); 2 episodes per unseen checkpoint.
@@ -293,8 +293,9 @@ def _small(task: Task) -> dict[str, Any]:
             snippets=dict(n_pairs=3000, min_length=10, max_length=30) if task.name == "hopper"
             else dict(n_pairs=3000, min_length=50, max_length=100),
             reward=dict(epochs=3),
-            # ~154k PPO steps per model on the learned reward (~1.5 min), 2 models per learned reward.
-            policy=dict(updates=150, n_envs=1, n_models=2, eval_episodes=5, ppo=_FAST_MUJOCO_PPO),
+            # ~102k PPO steps on the learned reward (~2 min at ~800 env-steps/s with these PPO settings):
+            # the good demonstrator's own PPO budget; one policy per learned reward (seeds give the spread).
+            policy=dict(updates=100, n_envs=1, n_models=1, eval_episodes=5, ppo=_FAST_MUJOCO_PPO),
             bc=dict(epochs=50),
             drex=dict(rollouts_per_level=3),
         )

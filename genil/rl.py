@@ -1,15 +1,24 @@
 """Policy learning on a learned reward, and evaluation on the true return.
 
-:class:`LearnedRewardVecEnv` replaces the environment's reward with the
-learned one, computed for all envs in one batched forward pass on the state
-each env arrived in (for a finished episode: its terminal observation, not the
-reset observation the VecEnv returns). The true reward is kept in
-``info["true_reward"]`` and the ``Monitor`` below it still records true
-episode returns. The learned reward is optionally scaled by a running
-estimate of the std of its discounted return (as SB3's ``VecNormalize`` does
-for rewards; no mean is subtracted, so its sign survives), and on MuJoCo an
-optional control cost ``-w * ||a||^2`` is added (the T-REX reference code adds
-it; off by default, recorded in every config).
+PPO sees the learned reward, computed on the state each env arrived in (for a
+finished episode: its terminal observation, not the reset observation the
+VecEnv returns). :class:`LearnedRewardVecEnv` records those states while PPO
+collects a rollout and hands PPO a zero placeholder reward; at the rollout's
+end :class:`RelabelRollout` computes the learned reward for every env and
+step of the rollout in ONE batched forward pass, adds it to the rollout
+buffer and recomputes returns and advantages. Adding (rather than
+overwriting) keeps SB3's bootstrap ``gamma * V(terminal state)`` on
+time-limit truncations, which SB3 adds to the step's reward. One call per
+rollout instead of one per env step is what keeps PPO on the learned reward
+about as fast as on the true reward (``benchmarks/test_bench_rl.py``).
+
+The learned reward is optionally scaled by a running estimate of the std of
+its discounted return, updated step by step in time order (as SB3's
+``VecNormalize`` does for rewards; no mean is subtracted, so its sign
+survives), and on MuJoCo an optional control cost ``-w * ||a||^2`` is added
+(the T-REX reference code adds it; off by default, recorded in every config).
+The true reward is kept in ``info["true_reward"]`` and the ``Monitor`` below
+the wrapper still records true episode returns.
 
 Evaluation always uses a fresh env with its own seed and reports the sum of
 the true per-step rewards per episode (never, e.g., the final x-position).
@@ -21,8 +30,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
-from torch import nn
 
 from genil.config import PolicyConfig
 from genil.demos import make_ppo, progress_callback
@@ -33,44 +42,11 @@ RewardFn = Callable[[np.ndarray], np.ndarray]
 Act = Callable[[np.ndarray], np.ndarray]
 
 
-def batched_reward(model) -> RewardFn:
-    """A :class:`~genil.reward.RewardModel` as a VecEnv-step reward: (n_envs, *obs_shape) -> (n_envs,).
-
-    For MLP rewards the layers' weights are copied into numpy once and the
-    ensemble mean is a handful of matmuls: with one or a few states per call,
-    torch's module dispatch would cost more than the environment step. Other
-    nets use ``model.per_step_rewards``. Both give the ensemble MEAN (tested
-    equal to float32 precision).
-    """
-    if model.kind != "mlp":
-        return model.per_step_rewards
-    members = []
-    for member in model.members:
-        linear = [layer for layer in member.net if isinstance(layer, nn.Linear)]
-        members.append([
-            (layer.weight.detach().numpy().T.copy(), None if layer.bias is None else layer.bias.detach().numpy().copy())
-            for layer in linear
-        ])
-
-    def reward(states: np.ndarray) -> np.ndarray:
-        inputs = np.asarray(states, dtype=np.float32).reshape(len(states), -1)
-        total = np.zeros(len(states), dtype=np.float32)
-        for layers in members:
-            x = inputs
-            for depth, (weight, bias) in enumerate(layers):
-                x = x @ weight
-                if bias is not None:
-                    x += bias
-                if depth < len(layers) - 1:
-                    np.maximum(x, 0.0, out=x)
-            total += x[:, 0]
-        return total / len(members)
-
-    return reward
-
-
 class LearnedRewardVecEnv(VecEnvWrapper):
-    """A VecEnv whose reward is ``reward_fn(next_states)``: (n_envs, *obs_shape) -> (n_envs,)."""
+    """A VecEnv that records arrival states and actions and returns reward 0; see :meth:`pop_rewards`.
+
+    ``reward_fn``: (n, *obs_shape) -> (n,), the learned reward of n states.
+    """
 
     def __init__(
         self,
@@ -88,14 +64,19 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.normalize = normalize
         self.gamma = gamma
         self.epsilon = epsilon
-        # Running count / mean / M2 of the discounted learned return (Welford, as plain floats:
-        # numpy reductions on an array of one or a few values cost more than the env step).
-        self.return_count, self.return_mean, self.return_m2 = 0, 0.0, 0.0
+        # Running count, sum and sum of squares (float64) of every env's discounted learned return so far,
+        # taken about a fixed shift (the first step's mean return) so the variance does not cancel.
+        self.return_count, self.return_sum, self.return_sumsq = 0, 0.0, 0.0
+        self.return_shift: float | None = None
         self.discounted_return = np.zeros(venv.num_envs)
         self._actions: np.ndarray | None = None
+        self._arrived: list[np.ndarray] = []
+        self._step_actions: list[np.ndarray] = []
+        self._dones: list[np.ndarray] = []
 
     def reset(self) -> np.ndarray:
         self.discounted_return[:] = 0.0
+        self._arrived.clear(), self._step_actions.clear(), self._dones.clear()
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -104,27 +85,75 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     def step_wait(self):
         obs, true_reward, dones, infos = self.venv.step_wait()
-        arrived = obs
-        if dones.any():
-            arrived = obs.copy()
-            for i in np.flatnonzero(dones):
-                arrived[i] = infos[i]["terminal_observation"]
-        reward = np.asarray(self.reward_fn(arrived), dtype=np.float64).reshape(self.num_envs)
+        arrived = obs.copy()
+        for i in np.flatnonzero(dones):
+            arrived[i] = infos[i]["terminal_observation"]
+        self._arrived.append(arrived)
+        self._dones.append(np.array(dones, dtype=bool))
         if self.control_cost_weight:
-            actions = np.asarray(self._actions, dtype=np.float64).reshape(self.num_envs, -1)
-            reward = reward - self.control_cost_weight * np.square(actions).sum(axis=1)
+            self._step_actions.append(np.asarray(self._actions, dtype=np.float64).reshape(self.num_envs, -1))
         for info, value in zip(infos, true_reward, strict=False):
             info["true_reward"] = float(value)
+        return obs, np.zeros(self.num_envs, dtype=np.float32), dones, infos
+
+    @property
+    def recorded_steps(self) -> int:
+        return len(self._arrived)
+
+    def pop_rewards(self) -> np.ndarray:
+        """The learned (normalised) rewards of the steps since the last call: (n_steps, n_envs), float32.
+
+        One ``reward_fn`` call over all n_steps * n_envs recorded states; the
+        record is then cleared.
+        """
+        n_steps = len(self._arrived)
+        if not n_steps:
+            return np.zeros((0, self.num_envs), dtype=np.float32)
+        states = np.concatenate(self._arrived)  # (n_steps * n_envs, *obs_shape), step-major
+        reward = np.asarray(self.reward_fn(states), dtype=np.float64).reshape(n_steps, self.num_envs)
+        if self.control_cost_weight:
+            reward = reward - self.control_cost_weight * np.square(np.stack(self._step_actions)).sum(axis=2)
         if self.normalize:
-            self.discounted_return = self.discounted_return * self.gamma + reward
-            for value in self.discounted_return.tolist():
-                self.return_count += 1
-                delta = value - self.return_mean
-                self.return_mean += delta / self.return_count
-                self.return_m2 += delta * (value - self.return_mean)
-            reward = reward / np.sqrt(self.return_m2 / self.return_count + self.epsilon)
-            self.discounted_return[dones] = 0.0
-        return obs, reward.astype(np.float32), dones, infos
+            reward = reward / self._running_return_std(reward, np.stack(self._dones))
+        self._arrived.clear(), self._step_actions.clear(), self._dones.clear()
+        return reward.astype(np.float32)
+
+    def _running_return_std(self, reward: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """Std of all discounted returns seen up to and including each step: (n_steps, 1)."""
+        returns = np.empty_like(reward)
+        running = self.discounted_return
+        for t in range(len(reward)):
+            running = running * self.gamma + reward[t]
+            returns[t] = running
+            running = np.where(dones[t], 0.0, running)
+        self.discounted_return = running
+        if self.return_shift is None:
+            self.return_shift = float(returns[0].mean())
+        returns -= self.return_shift
+        counts = self.return_count + self.num_envs * np.arange(1, len(reward) + 1)
+        sums = self.return_sum + np.cumsum(returns.sum(axis=1))
+        sumsqs = self.return_sumsq + np.cumsum(np.square(returns).sum(axis=1))
+        self.return_count, self.return_sum, self.return_sumsq = int(counts[-1]), float(sums[-1]), float(sumsqs[-1])
+        variance = np.maximum(sumsqs / counts - np.square(sums / counts), 0.0)
+        return np.sqrt(variance + self.epsilon)[:, None]
+
+
+class RelabelRollout(BaseCallback):
+    """Adds the learned rewards to PPO's rollout buffer at the end of each rollout and recomputes GAE."""
+
+    def __init__(self, venv: LearnedRewardVecEnv):
+        super().__init__()
+        self.venv = venv
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        if self.venv.recorded_steps != buffer.buffer_size:
+            raise RuntimeError(f"recorded {self.venv.recorded_steps} env steps for a rollout of {buffer.buffer_size}")
+        buffer.rewards += self.venv.pop_rewards()
+        buffer.compute_returns_and_advantage(last_values=self.locals["values"], dones=self.locals["dones"])
 
 
 def train_policy(
@@ -136,6 +165,7 @@ def train_policy(
 ):
     """PPO for ``config.updates`` updates on ``reward_fn`` (the true reward when None)."""
     venv = task.make_vec_env(config.n_envs, seed, max_episode_steps=config.max_episode_steps)
+    callbacks = [progress_callback(f"PPO {task.name}", config.updates, log, steps_per_update=config.steps_per_update)]
     if reward_fn is not None:
         venv = LearnedRewardVecEnv(
             venv,
@@ -144,9 +174,9 @@ def train_policy(
             normalize=config.normalize_reward,
             gamma=config.ppo.gamma,
         )
+        callbacks.insert(0, RelabelRollout(venv))
     model = make_ppo(task, venv, config.ppo, seed)
-    model.learn(total_timesteps=config.timesteps, callback=progress_callback(
-        f"PPO {task.name}", config.updates, log, steps_per_update=config.steps_per_update))
+    model.learn(total_timesteps=config.timesteps, callback=CallbackList(callbacks))
     venv.close()
     return model
 

@@ -38,7 +38,7 @@ from genil.methods import Learned, LearnedPolicy, LearnedReward, get_method, loa
 from genil.metrics import extrapolation_metrics, normalise_returns
 from genil.progress import Log, make_log
 from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, table_path, upsert
-from genil.rl import batched_reward, evaluate, ppo_act, train_policy
+from genil.rl import evaluate, ppo_act, train_policy
 from genil.seeding import derive_seed, make_rng
 from genil.store import content_hash, write_json, write_text
 from genil.tasks import get_task
@@ -218,7 +218,7 @@ def policy_stage(spec: RunSpec, config: ExperimentConfig, learned: Learned, dire
             act = learned.policy.act
         else:
             seed = derive_seed("ppo", spec.task, spec.method, spec.seed, trial)
-            model = train_policy(task, config.policy, seed, log, reward_fn=batched_reward(learned.model))
+            model = train_policy(task, config.policy, seed, log, reward_fn=learned.model.per_step_rewards)
             act = ppo_act(model, deterministic)
         evaluation = evaluate(
             task,
