@@ -5,6 +5,7 @@ import shutil
 import numpy as np
 import pandas as pd
 import pytest
+from stable_baselines3 import PPO
 
 from genil.data import Demonstrations, StateOnlyDemos
 from genil.errors import GenilError
@@ -54,6 +55,7 @@ def test_second_identical_call_is_a_cache_hit(halfcheetah_results, cache_dir):
     pd.testing.assert_frame_equal(again.rows, results["genil"].rows)
     for name in ("config.json", "environment.json", "log.txt", "fit.json", "reward.pt", "extrapolation.json", "policy_0.json"):
         assert (again.directory / name).is_file(), name
+    assert PPO.load(again.directory / "ppo_0.zip").policy is not None
 
 
 def test_same_seed_same_rows(halfcheetah_results, cache_dir, tmp_path):

@@ -35,6 +35,7 @@ import pandas as pd
 import pytest
 import regression_guard as guard
 import torch
+from stable_baselines3 import PPO
 
 from genil.cli import main
 from genil.config import preset
@@ -152,6 +153,8 @@ def check_no_corrupt_files(*roots: Path) -> list[Path]:
                 json.loads(path.read_text())
             elif name == "reward.pt":
                 RewardModel.load(path)
+            elif name.endswith(".zip"):
+                PPO.load(path)
             elif name == POINTS_FILE:
                 read_table(path, POINT_COLUMNS)
             elif name.endswith(".parquet"):
