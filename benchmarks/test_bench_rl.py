@@ -43,7 +43,7 @@ TASK = "halfcheetah"
 STEPS = 8192  # env steps per PPO run (updates x n_envs x n_steps, n_steps = 1024)
 ROUNDS = 3
 TARGET = 0.9
-ROLLOUT_STEPS = 1024  # PPO's n_steps in the small preset: the raw-stepping benchmark relabels this often
+ROLLOUT_STEPS = preset("small", TASK).policy.ppo.n_steps  # the raw-stepping benchmark relabels this often
 
 
 def _reward_model(obs_shape) -> RewardModel:

@@ -76,7 +76,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
 
     def reset(self) -> np.ndarray:
         self.discounted_return[:] = 0.0
-        self._arrived.clear(), self._step_actions.clear(), self._dones.clear()
+        self._clear_record()
         return self.venv.reset()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -115,8 +115,12 @@ class LearnedRewardVecEnv(VecEnvWrapper):
             reward = reward - self.control_cost_weight * np.square(np.stack(self._step_actions)).sum(axis=2)
         if self.normalize:
             reward = reward / self._running_return_std(reward, np.stack(self._dones))
-        self._arrived.clear(), self._step_actions.clear(), self._dones.clear()
+        self._clear_record()
         return reward.astype(np.float32)
+
+    def _clear_record(self) -> None:
+        for record in (self._arrived, self._step_actions, self._dones):
+            record.clear()
 
     def _running_return_std(self, reward: np.ndarray, dones: np.ndarray) -> np.ndarray:
         """Std of all discounted returns seen up to and including each step: (n_steps, 1)."""

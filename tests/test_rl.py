@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
+import genil.rl as rl
 from genil.config import preset
 from genil.reward import RewardConfig, RewardModel
-import genil.rl as rl
 from genil.rl import LearnedRewardVecEnv, RelabelRollout, evaluate
 from genil.tasks import get_task
 
