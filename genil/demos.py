@@ -16,7 +16,7 @@ a killed run resumes from the checkpoints it had saved.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +124,25 @@ def train_demonstrator(task: Task, config: DemoConfig, directory: Path, log: Log
     return paths
 
 
+def episode_steps(venv, act: Act, n_episodes: int) -> Iterator[tuple[np.ndarray, np.ndarray, float, bool, dict]]:
+    """Roll ``act`` in a single-env VecEnv until ``n_episodes`` episodes end.
+
+    Yields, per step, ``(obs, action, reward, done, info)`` for the one env:
+    the observation acted on (before the step), the action, the true reward,
+    whether the episode ended, and the step's info dict.
+    """
+    if venv.num_envs != 1:
+        raise ValueError(f"episodes are rolled in a VecEnv with one env, got {venv.num_envs}; use task.make_vec_env(1, seed)")
+    finished = 0
+    obs = venv.reset()
+    while finished < n_episodes:
+        action = act(obs)
+        next_obs, reward, done, info = venv.step(action)
+        yield obs[0], np.asarray(action)[0], float(reward[0]), bool(done[0]), info[0]
+        finished += int(done[0])
+        obs = next_obs
+
+
 def record_episodes(
     venv,
     act: Act,
@@ -138,19 +157,13 @@ def record_episodes(
     Step t records the observation the agent acted on, its action and the
     true reward it got. MuJoCo observations are stored as float32.
     """
-    if venv.num_envs != 1:
-        raise ValueError("record_episodes needs a VecEnv with one env")
     trajectories: list[Trajectory] = []
-    obs = venv.reset()
     observations, actions, rewards = [], [], []
-    while len(trajectories) < n_episodes:
-        action = act(obs)
-        next_obs, reward, done, info = venv.step(action)
-        observations.append(obs[0])
-        actions.append(np.asarray(action)[0])
-        rewards.append(float(reward[0]))
-        obs = next_obs
-        if done[0]:
+    for obs, action, reward, done, info in episode_steps(venv, act, n_episodes):
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        if done:
             stacked = np.stack(observations)
             if np.issubdtype(stacked.dtype, np.floating):
                 stacked = stacked.astype(np.float32)
@@ -162,7 +175,7 @@ def record_episodes(
                     checkpoint=checkpoint,
                     episode=len(trajectories),
                     seed=seed,
-                    terminated=not info[0].get("TimeLimit.truncated", False),
+                    terminated=not info.get("TimeLimit.truncated", False),
                     label=label,
                 )
             )

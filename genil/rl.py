@@ -34,12 +34,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from genil.config import PolicyConfig
-from genil.demos import make_ppo, progress_callback
+from genil.demos import Act, episode_steps, make_ppo, progress_callback
 from genil.progress import Log
 from genil.tasks import Task
 
 RewardFn = Callable[[np.ndarray], np.ndarray]
-Act = Callable[[np.ndarray], np.ndarray]
 
 
 class LearnedRewardVecEnv(VecEnvWrapper):
@@ -201,13 +200,11 @@ def evaluate(task: Task, act: Act, n_episodes: int, seed: int, max_episode_steps
     """Run ``act`` for ``n_episodes`` full episodes on the true reward (fresh env, own seed)."""
     venv = task.make_vec_env(1, seed, max_episode_steps=max_episode_steps)
     returns, lengths = [], []
-    obs = venv.reset()
     episode_return, episode_length = 0.0, 0
-    while len(returns) < n_episodes:
-        obs, reward, done, _ = venv.step(act(obs))
-        episode_return += float(reward[0])
+    for _obs, _action, reward, done, _info in episode_steps(venv, act, n_episodes):
+        episode_return += reward
         episode_length += 1
-        if done[0]:
+        if done:
             returns.append(episode_return)
             lengths.append(episode_length)
             episode_return, episode_length = 0.0, 0

@@ -6,6 +6,7 @@ import torch
 
 import genil.rl as rl
 from genil.config import preset
+from genil.demos import record_episodes
 from genil.reward import RewardConfig, RewardModel
 from genil.rl import LearnedRewardVecEnv, RelabelRollout, evaluate
 from genil.tasks import get_task
@@ -132,6 +133,28 @@ def test_evaluate_reports_the_sum_of_true_rewards():
     assert evaluation.returns.shape == (2,) and (evaluation.lengths <= 30).all()
     # Hopper's reward is ~1 alive bonus per step: the return is close to the episode length, not a position.
     assert np.all(np.abs(evaluation.returns - evaluation.lengths) < 0.5 * evaluation.lengths)
+
+
+def test_evaluate_and_recorded_episodes_see_the_same_episodes():
+    task, seed = get_task("hopper"), 4
+    zero_action = lambda obs: np.zeros((1, 3), dtype=np.float32)  # noqa: E731 - a deterministic policy
+    evaluation = evaluate(task, zero_action, 3, seed=seed, max_episode_steps=25)
+    venv = task.make_vec_env(1, seed, max_episode_steps=25)
+    recorded = record_episodes(venv, zero_action, 3, seed=seed)
+    venv.close()
+    np.testing.assert_array_equal(evaluation.lengths, [len(t) for t in recorded])
+    np.testing.assert_allclose(evaluation.returns, [t.episode_return for t in recorded], rtol=1e-12)
+    # Step 0 records the reset observation: the one the first action was chosen on.
+    fresh = task.make_vec_env(1, seed, max_episode_steps=25)
+    np.testing.assert_array_equal(recorded[0].observations[0], fresh.reset()[0].astype(np.float32))
+    fresh.close()
+
+
+def test_episodes_need_a_single_env_vec_env():
+    venv = get_task("hopper").make_vec_env(2, 0)
+    with pytest.raises(ValueError, match="one env, got 2"):
+        record_episodes(venv, lambda obs: np.zeros((2, 3), dtype=np.float32), 1)
+    venv.close()
 
 
 @pytest.mark.parametrize("ensemble_size", [1, 3])

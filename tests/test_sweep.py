@@ -239,8 +239,13 @@ def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path):
 
 
 def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
+    # Own run cache (the demos are shared): trials that earlier tests already ran would finish from
+    # the cache in milliseconds, and the kill below would land after the trial it aimed at had ended.
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "demos").symlink_to(sweep_cache / "demos", target_is_directory=True)
     journal = tmp_path / "study.log"
-    command = _worker(sweep_cache, tmp_path / "results", "--trials", "4", "--seeds", "2", "--heldout-seeds", "0",
+    command = _worker(cache, tmp_path / "results", "--trials", "4", "--seeds", "2", "--heldout-seeds", "0",
                       "--storage", f"journal:{journal}", "--heartbeat", "0.5")
     worker = subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 90
@@ -266,6 +271,7 @@ def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
         worker.wait(timeout=30)
     assert before, "the worker finished or never reached a second trial before it could be killed"
     assert worker.returncode == -signal.SIGKILL
+    assert _journal_study(journal).get_trials(states=(TrialState.RUNNING,)), "the trial ended before the kill landed"
 
     restart = subprocess.run(command, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert restart.returncode == 0, restart.stderr[-2000:]
