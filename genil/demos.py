@@ -138,8 +138,9 @@ def episode_steps(venv, act: Act, n_episodes: int) -> Iterator[tuple[np.ndarray,
     while finished < n_episodes:
         action = act(obs)
         next_obs, reward, done, info = venv.step(action)
-        yield obs[0], np.asarray(action)[0], float(reward[0]), bool(done[0]), info[0]
-        finished += int(done[0])
+        ended = bool(done[0])
+        yield obs[0], np.asarray(action)[0], float(reward[0]), ended, info[0]
+        finished += ended
         obs = next_obs
 
 
