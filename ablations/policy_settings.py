@@ -4,12 +4,16 @@ Every setting runs the same methods on the same units; the learned reward of
 a unit is the same under every setting (the fit depends only on the demos,
 the reward-learning config and the seed), so what differs is PPO on it:
 
-* ``default``: the preset's own policy stage;
-* ``obs-norm``: ``policy.normalize_observations=true`` (``VecNormalize`` on the
-  policy's observations, outside the learned reward);
-* ``step-std-clip``: ``policy.reward_scaling=step_std_clip`` (the T-REX
-  reference wrapper's per-step scaling; learned rewards only, so the oracle
-  does not run it).
+* ``obs-norm``: ``VecNormalize`` on the policy's observations, outside the
+  learned reward (the ``small``/``paper`` MuJoCo default), ``return_std`` scaling;
+* ``no-obs-norm``: raw observations, ``return_std`` scaling;
+* ``step-std-clip``: raw observations and the T-REX reference wrapper's
+  per-step scaling (learned rewards only, so the oracle does not run it).
+
+Each setting states every field it compares, not only its change from the
+preset, so its rows keep their meaning when a preset's default changes. Rows
+are labelled by the setting's name, recorded with its configuration in the
+variant registry like any ``--variant``.
 
 Rows go to ``<results-dir>/<preset>/runs.parquet`` (default results dir:
 ``results/<preset>/policy_settings``, apart from the main table), and
@@ -33,17 +37,17 @@ from genil.store import write_text
 from genil.variants import variant_label
 
 SETTINGS: dict[str, tuple[str, ...]] = {
-    "default": (),
-    "obs-norm": ("policy.normalize_observations=true",),
-    "step-std-clip": ("policy.reward_scaling=step_std_clip",),
+    "obs-norm": ("policy.normalize_observations=true", "policy.reward_scaling=return_std"),
+    "no-obs-norm": ("policy.normalize_observations=false", "policy.reward_scaling=return_std"),
+    "step-std-clip": ("policy.normalize_observations=false", "policy.reward_scaling=step_std_clip"),
 }
 LEARNED_REWARD_ONLY = {"step-std-clip"}
 METRICS = ("return_mean", "normalized_score")
 
 
 def label(setting: str) -> str:
-    """The variant label of a setting's rows: the one ``python -m genil grid --set ...`` gives them."""
-    return variant_label(SETTINGS[setting])
+    """The variant label of a setting's rows: its name, as ``python -m genil grid --variant NAME`` gives it."""
+    return variant_label(SETTINGS[setting], given=setting)
 
 
 def summary(results_dir: Path, preset: str) -> str:
@@ -72,7 +76,7 @@ def summary(results_dir: Path, preset: str) -> str:
         f"`{Path(results_dir) / preset / 'runs.parquet'}` ({provenance(policy)}). Unit: one (demonstrator, seed) run, "
         "its value the mean over its PPO models; sd over units (ddof=1).",
         "",
-        *(f"- `{s}`: {', '.join(f'`{o}`' for o in SETTINGS[s]) or 'the preset as it is'}" for s in SETTINGS),
+        *(f"- `{s}`: {', '.join(f'`{o}`' for o in SETTINGS[s])}" for s in SETTINGS),
         "",
         markdown_table(header, lines, "lllrrr"),
     ])

@@ -179,7 +179,9 @@ class PolicyConfig:
     what was learned from observations) and ``alive_bonus`` is added to every
     step's reward (0 by default). ``normalize_observations`` (MuJoCo only)
     gives the policy running-normalised observations (the reward net still
-    sees raw states); off by default.
+    sees raw states); off in the dataclass and at ``smoke``, on for MuJoCo at
+    ``small`` and ``paper`` (as in the T-REX/GenIL reference code; measured by
+    ``python -m ablations.policy_settings``).
     """
 
     updates: int = 480
@@ -378,7 +380,9 @@ def _small(task: Task) -> dict[str, Any]:
             reward=dict(epochs=3),
             # ~102k PPO steps on the learned reward (~2 min at ~800 env-steps/s with these PPO settings):
             # the good demonstrator's own PPO budget; one policy per learned reward (seeds give the spread).
-            policy=dict(updates=100, n_envs=1, n_models=1, eval_episodes=5, ppo=_FAST_MUJOCO_PPO),
+            # Observations normalised for the policy (measured: higher true return for GenIL and the oracle).
+            policy=dict(updates=100, n_envs=1, n_models=1, eval_episodes=5, normalize_observations=True,
+                        ppo=_FAST_MUJOCO_PPO),
             bc=dict(epochs=50),
             drex=dict(rollouts_per_level=3),
         )
@@ -401,7 +405,7 @@ def _paper(task: Task) -> dict[str, Any]:
     if task.domain == "mujoco":
         return dict(
             demos=dict(),  # the dataclass defaults are the paper's MuJoCo settings (baselines PPO + VecNormalize)
-            policy=dict(updates=480, n_models=5),
+            policy=dict(updates=480, n_models=5, normalize_observations=True),
         )
     return dict(
         demos=dict(

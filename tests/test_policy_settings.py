@@ -20,8 +20,8 @@ def test_settings_run_and_the_summary_is_the_tables_unit_means(halfcheetah_demos
     policy = runs[(runs["stage"] == "policy") & (runs["metric"] == "return_mean")]
     ran = set(zip(policy["method"], policy["variant"], strict=True))
     labels = {s: policy_settings.label(s) for s in policy_settings.SETTINGS}
-    assert ran == {("genil", labels["default"]), ("genil", labels["obs-norm"]), ("genil", labels["step-std-clip"]),
-                   ("oracle", labels["default"]), ("oracle", labels["obs-norm"])}, "the oracle learns no reward to scale"
+    assert ran == {("genil", labels["no-obs-norm"]), ("genil", labels["obs-norm"]), ("genil", labels["step-std-clip"]),
+                   ("oracle", labels["no-obs-norm"]), ("oracle", labels["obs-norm"])}, "the oracle learns no reward to scale"
     text = (tmp_path / "summary.md").read_text()
     assert text.strip() in capsys.readouterr().out
     for (method, variant), rows in policy.groupby(["method", "variant"]):
