@@ -378,11 +378,11 @@ def _small(task: Task) -> dict[str, Any]:
             snippets=dict(n_pairs=3000, min_length=10, max_length=30) if task.name == "hopper"
             else dict(n_pairs=3000, min_length=50, max_length=100),
             reward=dict(epochs=3),
-            # ~102k PPO steps on the learned reward (~2 min at ~800 env-steps/s with these PPO settings):
-            # the good demonstrator's own PPO budget; one policy per learned reward (seeds give the spread).
+            # ~102k PPO steps on the learned reward, 1024 per update as 4 envs x 256 (~2.5x the env-steps/s
+            # of one env; under a minute per policy); one policy per learned reward (seeds give the spread).
             # Observations normalised for the policy (measured: higher true return for GenIL and the oracle).
-            policy=dict(updates=100, n_envs=1, n_models=1, eval_episodes=5, normalize_observations=True,
-                        ppo=_FAST_MUJOCO_PPO),
+            policy=dict(updates=100, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
+                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256)),
             bc=dict(epochs=50),
             drex=dict(rollouts_per_level=3),
         )
