@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= smoke
 TASK ?= halfcheetah
-METHODS ?= genil trex drex bc
+METHODS ?=  # empty: every registered method but the calibration rows (python -m genil grid's default)
 SEEDS ?= 0
 
 .PHONY: install smoke test test-all bench lint clean
@@ -24,7 +24,7 @@ install: $(STAMP)
 
 ## The main job on its embedded default: the smoke preset on HalfCheetah, every method, end to end.
 smoke: $(STAMP)
-	$(PY) -m genil grid --tasks $(TASK) --methods $(METHODS) --seeds $(SEEDS) --preset $(PRESET) --stage all
+	$(PY) -m genil grid --tasks $(TASK) $(if $(strip $(METHODS)),--methods $(METHODS)) --seeds $(SEEDS) --preset $(PRESET) --stage all
 	$(PY) -m genil leaderboard --preset $(PRESET)
 
 ## The default test suite (slow tests excluded); under 10 minutes on 2 cores.

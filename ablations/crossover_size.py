@@ -17,7 +17,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from genil.cli import DEFAULT_RESULTS, default_cache, guarded
+from genil.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
+from genil.cli import guarded
 from genil.grid import GridOptions, expand, run_grid
 from genil.runner import RunSpec
 from paper_figures import figure4
@@ -32,28 +33,22 @@ def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], pres
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ablations.crossover_size", description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=["halfcheetah"])
+    parser = Parser(prog="python -m ablations.crossover_size", description=__doc__.splitlines()[0])
+    add_tasks(parser, default=["halfcheetah"])
     parser.add_argument("--steps", nargs="+", type=int, default=list(DEFAULT_STEPS), help="crossover step sizes K")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--preset", default="smoke", help="smoke | small | paper (default: smoke)")
-    parser.add_argument("--stage", default="all", help="extrapolation | policy | all (Figure 4 needs policy)")
+    add_stage(parser, "all")  # Figure 4 needs the policy stage
     parser.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per process (default: 1)")
-    parser.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS, help="tidy results tables (default: results/)")
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="demonstrators, demos, run directories (default: $GENIL_CACHE_DIR or ~/.cache/genil-bench)")
     parser.add_argument("--out", type=Path, default=None, help="Figure 4 folder (default: paper_figures/<preset>/)")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    add_run_options(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-
     def run() -> int:
         import torch
 
+        args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))
         cells = specs(args.tasks, args.steps, args.seeds, args.preset)
         options = GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir or default_cache(),

@@ -29,7 +29,18 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from genil.cli import default_cache, guarded
+from genil.arguments import (
+    DEFAULT_RESULTS,
+    Parser,
+    add_cache_dir,
+    add_methods,
+    add_preset,
+    add_quiet,
+    add_results_dir,
+    add_tasks,
+    default_cache,
+)
+from genil.cli import guarded
 from genil.grid import GridOptions, expand, run_grid
 from genil.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
 from genil.results import load_runs
@@ -85,29 +96,27 @@ def summary(results_dir: Path, preset: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m ablations.policy_settings", description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=["halfcheetah", "hopper"])
-    parser.add_argument("--methods", nargs="+", default=["genil", "oracle"])
+    parser = Parser(prog="python -m ablations.policy_settings", description=__doc__.splitlines()[0])
+    add_tasks(parser, default=["halfcheetah", "hopper"])
+    add_methods(parser, default=["genil", "oracle"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
-    parser.add_argument("--preset", default="small", choices=("smoke", "small", "paper"))
+    add_preset(parser, "small")
     parser.add_argument("--jobs", type=int, default=1)
-    parser.add_argument("--results-dir", type=Path, default=None,
-                        help="where the rows go (default: results/<preset>/policy_settings)")
-    parser.add_argument("--cache-dir", type=Path, default=None)
-    parser.add_argument("--quiet", action="store_true")
+    add_results_dir(parser, None, "where the rows go (default: results/<preset>/policy_settings)")
+    add_cache_dir(parser)
+    add_quiet(parser)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    results_dir = args.results_dir or Path("results") / args.preset / "policy_settings"
-    options = GridOptions(stage="all", results_dir=results_dir, cache_dir=args.cache_dir or default_cache(),
-                          command=shlex.join(sys.argv), quiet=args.quiet)
-
     def run() -> int:
         import torch
 
+        args = build_parser().parse_args(argv)
+        results_dir = args.results_dir or DEFAULT_RESULTS / args.preset / "policy_settings"
+        options = GridOptions(stage="all", results_dir=results_dir, cache_dir=args.cache_dir or default_cache(),
+                              command=shlex.join(sys.argv), quiet=args.quiet)
         torch.set_num_threads(1)  # one thread per PPO process is fastest for MLP policies
         for setting in args.settings:
             methods = [m for m in args.methods if not (setting in LEARNED_REWARD_ONLY and m == "oracle")]

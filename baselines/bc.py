@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any, ClassVar
+
 import numpy as np
 
-from genil.cloning import train_bc
+from genil.cloning import BCConfig, train_bc
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations
 from genil.methods import LearnedPolicy
@@ -16,6 +18,14 @@ class BC:
     name = "bc"
     observation_only = False
     sections = ("bc",)
+    config_sections: ClassVar[dict[str, type]] = {"bc": BCConfig}
+
+    @staticmethod
+    def preset_values(preset: str, task: Task) -> dict[str, dict[str, Any]]:
+        """Fewer epochs at ``smoke``; the dataclass defaults (50 epochs) otherwise."""
+        if preset == "smoke":
+            return {"bc": dict(epochs=5 if task.domain == "mujoco" else 2)}
+        return {}
 
     def fit(self, demos: Demonstrations, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedPolicy:
         log(f"{task.name}: behaviour cloning on the good demo ({len(demos.good)} steps)")

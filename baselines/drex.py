@@ -13,12 +13,16 @@ D-REX needs actions (for BC) and environment interaction (for the rollouts).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
 import numpy as np
 
-from genil.cloning import train_bc
+from genil.cloning import BCConfig, train_bc
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations
 from genil.demos import record_episodes
+from genil.errors import require
 from genil.methods import LearnedReward, learn_reward
 from genil.progress import Log
 from genil.ranking import RankedSet
@@ -26,10 +30,51 @@ from genil.seeding import child_seed
 from genil.tasks import Task
 
 
+@dataclass(frozen=True)
+class DrexConfig:
+    """The ``drex`` section: D-REX's automatically ranked rollouts, the BC policy with action noise.
+
+    Noise ``eps`` means: with probability eps take a uniformly random action
+    (epsilon-greedy for discrete actions, a uniform random action for
+    continuous ones). Less noise ranks higher.
+    """
+
+    noise_levels: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.02)
+    rollouts_per_level: int = 5
+    max_episode_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        require(len(self.noise_levels) >= 2, "drex.noise_levels", "needs at least 2 levels")
+        require(
+            all(0 <= eps <= 1 for eps in self.noise_levels),
+            "drex.noise_levels",
+            f"must all lie in [0, 1], got {self.noise_levels}",
+        )
+        require(len(set(self.noise_levels)) == len(self.noise_levels), "drex.noise_levels", "must be distinct")
+        require(self.rollouts_per_level >= 1, "drex.rollouts_per_level", f"must be >= 1, got {self.rollouts_per_level}")
+        require(
+            self.max_episode_steps is None or self.max_episode_steps >= 1,
+            "drex.max_episode_steps",
+            f"must be >= 1 or None, got {self.max_episode_steps}",
+        )
+
+
 class DREX:
     name = "drex"
     observation_only = False
     sections = ("bc", "drex", "snippets", "reward")
+    config_sections: ClassVar[dict[str, type]] = {"bc": BCConfig, "drex": DrexConfig}
+
+    @staticmethod
+    def preset_values(preset: str, task: Task) -> dict[str, dict[str, Any]]:
+        """Three noise levels and short rollouts at ``smoke``; fewer rollouts per level at ``small``."""
+        mujoco = task.domain == "mujoco"
+        if preset == "smoke":
+            return {"drex": dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=2 if mujoco else 1,
+                                 max_episode_steps=200 if mujoco else 150)}
+        if preset == "small":
+            return {"drex": dict(rollouts_per_level=3) if mujoco else dict(rollouts_per_level=2, max_episode_steps=2000)}
+        return {}
 
     def fit(self, demos: Demonstrations, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
         policy = train_bc(demos.good, task, config.bc, rng)

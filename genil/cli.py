@@ -7,30 +7,30 @@ exit status 2; nothing already stored is overwritten.
 from __future__ import annotations
 
 import argparse
-import os
 import shlex
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from genil.arguments import (
+    DEFAULT_RESULTS,
+    Parser,
+    add_cache_dir,
+    add_methods,
+    add_run_options,
+    add_stage,
+    add_tasks,
+    default_cache,
+)
 from genil.errors import GenilError
+from genil.registry import method_names
 
-DEFAULT_RESULTS = Path("results")
-
-
-def default_cache() -> Path:
-    return Path(os.environ.get("GENIL_CACHE_DIR", Path.home() / ".cache" / "genil-bench"))
-
+__all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"]
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="smoke", help="smoke | small | paper (default: smoke)")
+    add_run_options(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field, e.g. --set genetic.crossover_step=5 (repeatable)")
-    parser.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS, help="tidy results tables (default: results/)")
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="demonstrators, demos, run directories (default: $GENIL_CACHE_DIR or ~/.cache/genil-bench)")
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per process (default: 1)")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
 def _unit(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +43,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from genil import demonstrators
-    from genil.config import preset, with_overrides
+    from genil.config import resolve_config
     from genil.demos import check_order, demos_key, summarise
     from genil.grid import check_unique, make_demo_sets
     from genil.progress import make_log
@@ -53,7 +53,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
 
     if args.task is None:
         raise GenilError("demos needs --task T (or `demos import --task T --from PATH --name NAME`)")
-    config = with_overrides(preset(args.preset, args.task), args.overrides)
+    config = resolve_config(args.preset, args.task, args.overrides)
     seeds = args.demo_seeds if args.demo_seeds is not None else list(range(config.demos.n_demonstrators))
     check_unique("--demo-seeds", seeds)
     check_writable(args.results_dir, "results directory")
@@ -181,11 +181,11 @@ def cmd_db(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m genil", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m genil", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     demos = sub.add_parser("demos", help="train the PPO demonstrators, record their demo sets (cached), report them")
-    demos.add_argument("--task", help="the task (required)")
+    add_tasks(demos, "--task", help="the task (required)")
     demos.add_argument("--demo-seeds", nargs="+", type=int, default=None,
                        help="demonstrator seeds (default: 0 .. demos.n_demonstrators - 1)")
     demos.add_argument("--jobs", type=int, default=1, help="demonstrators trained at once (default: 1)")
@@ -193,36 +193,36 @@ def build_parser() -> argparse.ArgumentParser:
     demos.set_defaults(func=cmd_demos)
     demos_sub = demos.add_subparsers(dest="demos_command", metavar="import")
     imports = demos_sub.add_parser("import", help="store trajectories you already have as a demo set NAME")
-    imports.add_argument("--task", required=True)
+    add_tasks(imports, "--task", required=True)
     imports.add_argument("--from", dest="source", required=True, metavar="PATH",
                          help="a folder of .npz episodes with a manifest.json, or minari:<dataset id>")
     imports.add_argument("--name", required=True, help="the set's name, for run/grid --demos NAME")
     imports.add_argument("--bad-episode", type=int, default=None, help="Minari: the bad demo's episode id")
     imports.add_argument("--good-episode", type=int, default=None, help="Minari: the good demo's episode id")
     imports.add_argument("--replace", action="store_true", help="overwrite an imported set of the same name")
-    imports.add_argument("--cache-dir", type=Path, default=None, help="(default: $GENIL_CACHE_DIR or ~/.cache/genil-bench)")
+    add_cache_dir(imports)
     imports.set_defaults(func=cmd_demos_import)
 
     run = sub.add_parser("run", help="one (task, method, seed) run")
-    run.add_argument("--task", required=True)
-    run.add_argument("--method", required=True, help="genil | trex | drex | bc")
+    add_tasks(run, "--task", required=True)
+    add_methods(run, "--method", required=True)
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--demo-seed", type=int, default=None,
                      help="demonstrator seed (default: seed mod demos.n_demonstrators)")
-    run.add_argument("--stage", default="extrapolation", help="extrapolation | policy | all (default: extrapolation)")
+    add_stage(run, "extrapolation")
     run.add_argument("--variant", default=None, help="label for the rows (default: 'default', or the overrides)")
     run.add_argument("--demos", default=None, metavar="NAME", help="learn from imported demo set NAME (see `demos import`)")
     _common(run)
     run.set_defaults(func=cmd_run)
 
     grid = sub.add_parser("grid", help="every (task, method, seed) combination")
-    grid.add_argument("--tasks", nargs="+", required=True)
-    grid.add_argument("--methods", nargs="+", default=["genil", "trex", "drex", "bc"])
+    add_tasks(grid, required=True)
+    add_methods(grid, default=method_names(), help="(default: every registered method but the calibration rows)")
     grid.add_argument("--seeds", nargs="+", type=int, default=[0])
     grid.add_argument("--demo-seeds", nargs="+", type=int, default=None,
                       help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
                            "s mod demos.n_demonstrators)")
-    grid.add_argument("--stage", default="all", help="extrapolation | policy | all (default: all)")
+    add_stage(grid, "all")
     grid.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
     grid.add_argument("--storage", default=None,
                       help="Optuna storage shared by many workers (sqlite:///grid.db, postgresql://..., journal:path)")
@@ -242,6 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
     board.set_defaults(func=cmd_leaderboard)
 
     compare = sub.add_parser("compare", help="statistical comparison of two methods")
+    # Free names (not the registry's): the table says which methods it has, and the error lists them.
     compare.add_argument("--a", required=True)
     compare.add_argument("--b", required=True)
     compare.add_argument("--metric", default="normalized_score")
@@ -272,11 +273,10 @@ def guarded(func: Callable[[], int]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if getattr(args, "cache_dir", "unset") is None:
-        args.cache_dir = default_cache()
-
     def run() -> int:
+        args = build_parser().parse_args(argv)
+        if getattr(args, "cache_dir", "unset") is None:
+            args.cache_dir = default_cache()
         if hasattr(args, "torch_threads"):
             import torch
 

@@ -9,16 +9,34 @@ allowed to see them (BC, D-REX) call it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from genil.config import BCConfig
 from genil.data import Trajectory
+from genil.errors import require
 from genil.seeding import child_seed
 from genil.tasks import Task
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Behaviour cloning (the ``bc`` section: the BC baseline, and D-REX's first step)."""
+
+    hidden_size: int = 256
+    n_hidden_layers: int = 2
+    epochs: int = 50
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_size"):
+            require(getattr(self, name) >= 1, f"bc.{name}", f"must be >= 1, got {getattr(self, name)}")
+        require(self.learning_rate > 0, "bc.learning_rate", f"must be > 0, got {self.learning_rate}")
+        require(math.isfinite(self.learning_rate), "bc.learning_rate", f"must be a finite number, got {self.learning_rate}")
 
 
 def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:

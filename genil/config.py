@@ -13,20 +13,21 @@ demos from checkpoints 40 and 220 (MuJoCo) or 400 and 1000 (Atari).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import types
 import typing
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from genil.errors import ConfigError, require
-from genil.genetic import GeneticConfig
+from genil.errors import ConfigError, require, unknown_name
 from genil.ranking import SnippetConfig
+from genil.registry import PRESETS
 from genil.reward import RewardConfig
 from genil.tasks import Task, get_task
 
-PRESETS = ("smoke", "small", "paper")
 MIN_EVALUATION_STEPS = 10
 
 
@@ -227,68 +228,78 @@ class PolicyConfig:
         return self.updates * self.steps_per_update
 
 
-@dataclass(frozen=True)
-class BCConfig:
-    """Behaviour cloning (BC baseline, and D-REX's first step)."""
-
-    hidden_size: int = 256
-    n_hidden_layers: int = 2
-    epochs: int = 50
-    batch_size: int = 64
-    learning_rate: float = 1e-3
-
-    def __post_init__(self) -> None:
-        for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_size"):
-            require(getattr(self, name) >= 1, f"bc.{name}", f"must be >= 1, got {getattr(self, name)}")
-        require(self.learning_rate > 0, "bc.learning_rate", f"must be > 0, got {self.learning_rate}")
-        require(_finite(self.learning_rate), "bc.learning_rate", f"must be a finite number, got {self.learning_rate}")
+CORE_SECTIONS: dict[str, type] = {
+    "demos": DemoConfig, "snippets": SnippetConfig, "reward": RewardConfig, "policy": PolicyConfig,
+}
+"""The sections every run has; the registered methods add their own (:func:`section_types`)."""
 
 
-@dataclass(frozen=True)
-class DrexConfig:
-    """D-REX's automatically ranked rollouts: the BC policy with action noise.
+def method_sections() -> dict[str, type]:
+    """``section -> config dataclass`` declared by the registered methods (their ``config_sections``).
 
-    Noise ``eps`` means: with probability eps take a uniformly random action
-    (epsilon-greedy for discrete actions, a uniform random action for
-    continuous ones). Less noise ranks higher.
+    Two methods may declare one section (D-REX reads BC's ``bc``) only with the same class.
     """
+    from genil.registry import REGISTRY, method_class
 
-    noise_levels: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.02)
-    rollouts_per_level: int = 5
-    max_episode_steps: int | None = None
+    sections: dict[str, type] = {}
+    for name in REGISTRY:
+        for section, cls in getattr(method_class(name), "config_sections", {}).items():
+            if section in CORE_SECTIONS or section in ("preset", "task"):
+                raise ConfigError(f"method {name!r} declares config section {section!r}, which the core owns; rename it")
+            if sections.setdefault(section, cls) is not cls:
+                raise ConfigError(f"method {name!r} declares config section {section!r} as {cls.__name__}, "
+                                  f"another method as {sections[section].__name__}; share one class or rename it")
+    return sections
 
-    def __post_init__(self) -> None:
-        require(len(self.noise_levels) >= 2, "drex.noise_levels", "needs at least 2 levels")
-        require(
-            all(0 <= eps <= 1 for eps in self.noise_levels),
-            "drex.noise_levels",
-            f"must all lie in [0, 1], got {self.noise_levels}",
-        )
-        require(len(set(self.noise_levels)) == len(self.noise_levels), "drex.noise_levels", "must be distinct")
-        require(self.rollouts_per_level >= 1, "drex.rollouts_per_level", f"must be >= 1, got {self.rollouts_per_level}")
-        require(
-            self.max_episode_steps is None or self.max_episode_steps >= 1,
-            "drex.max_episode_steps",
-            f"must be >= 1 or None, got {self.max_episode_steps}",
-        )
+
+def section_types() -> dict[str, type]:
+    """Every section of an :class:`ExperimentConfig`: the core's, then the methods'."""
+    return {**CORE_SECTIONS, **method_sections()}
+
+
+class Sections(Mapping):
+    """A read-only ``name -> section`` mapping (picklable, unlike ``types.MappingProxyType``)."""
+
+    def __init__(self, sections: Mapping[str, Any]):
+        self._sections = dict(sections)
+
+    def __getitem__(self, name: str) -> Any:
+        return self._sections[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._sections)
+
+    def __len__(self) -> int:
+        return len(self._sections)
+
+    def __repr__(self) -> str:
+        return f"Sections({self._sections!r})"
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """The resolved configuration of one run (besides task, method and seed)."""
+    """The resolved configuration of one run (besides task, method and seed).
+
+    The core sections are fields; ``methods`` holds the sections the registered
+    methods own (``genetic``, ``bc``, ``drex``, ...), read as attributes too
+    (``config.genetic``). Serialised flat: ``{"preset", "task", "demos", ...,
+    "genetic", "bc", ...}``.
+    """
 
     preset: str
     task: str
     demos: DemoConfig
-    genetic: GeneticConfig
     snippets: SnippetConfig
     reward: RewardConfig
     policy: PolicyConfig
-    bc: BCConfig
-    drex: DrexConfig
+    methods: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         task = get_task(self.task)
+        for name, section in self.methods.items():
+            if name in CORE_SECTIONS or not dataclasses.is_dataclass(section):
+                raise ConfigError(f"config section {name!r} must be a method's config dataclass, got {section!r}")
+        object.__setattr__(self, "methods", Sections(self.methods))
         require(
             not (self.demos.normalize and task.domain == "atari"),
             "demos.normalize",
@@ -300,15 +311,25 @@ class ExperimentConfig:
             f"is for MuJoCo state vectors, not {self.task}'s Atari frames; leave it false",
         )
 
+    def __getattr__(self, name: str) -> Any:
+        methods = self.__dict__.get("methods", {})
+        if name in methods:
+            return methods[name]
+        raise AttributeError(f"config has no section {name!r} (sections: {', '.join(self.sections())})")
+
+    def sections(self) -> dict[str, Any]:
+        """``name -> section`` for the core's and the methods' sections."""
+        return {**{name: getattr(self, name) for name in CORE_SECTIONS}, **self.methods}
+
+    def section(self, name: str) -> Any:
+        return getattr(self, name)
+
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ExperimentConfig:
         return from_dict(cls, data, "config")
-
-    def section(self, name: str) -> Any:
-        return getattr(self, name)
 
 
 # ----------------------------------------------------------------------------
@@ -333,13 +354,10 @@ def _smoke(task: Task) -> dict[str, Any]:
                 episodes_per_checkpoint=1, max_episode_steps=1000, normalize=False,
                 ppo=_FAST_MUJOCO_PPO,
             ),
-            genetic=dict(n_offspring=12, n_ranks=6, crossover_step=9),
             snippets=dict(n_pairs=600, min_length=20, max_length=60),
             reward=dict(epochs=2),
             policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2,
                         ppo=dict(n_steps=256, batch_size=64, n_epochs=2)),
-            bc=dict(epochs=5),
-            drex=dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=2, max_episode_steps=200),
         )
     return dict(
         demos=dict(
@@ -348,13 +366,10 @@ def _smoke(task: Task) -> dict[str, Any]:
             misordered="warn",
             ppo=dict(n_steps=64, batch_size=32, n_epochs=2, learning_rate=2.5e-4, ent_coef=0.01),
         ),
-        genetic=dict(n_offspring=6, n_ranks=4, crossover_step=9),
         snippets=dict(n_pairs=100, min_length=10, max_length=30, progress_constraint=True),
         reward=dict(epochs=1, batch_pairs=8),
         policy=dict(updates=2, n_envs=1, n_models=1, eval_episodes=1, max_episode_steps=150,
                     ppo=dict(n_steps=64, batch_size=32, n_epochs=1, learning_rate=2.5e-4, ent_coef=0.01)),
-        bc=dict(epochs=2),
-        drex=dict(noise_levels=(1.0, 0.5, 0.02), rollouts_per_level=1, max_episode_steps=150),
     )
 
 
@@ -383,8 +398,6 @@ def _small(task: Task) -> dict[str, Any]:
             # Observations normalised for the policy (measured: higher true return for GenIL and the oracle).
             policy=dict(updates=100, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
                         ppo=dict(_FAST_MUJOCO_PPO, n_steps=256)),
-            bc=dict(epochs=50),
-            drex=dict(rollouts_per_level=3),
         )
     return dict(
         # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
@@ -396,7 +409,6 @@ def _small(task: Task) -> dict[str, Any]:
         snippets=dict(n_pairs=2000, min_length=50, max_length=100, progress_constraint=True),
         reward=dict(epochs=1, batch_pairs=16),
         policy=dict(updates=100, n_envs=8, n_models=1, eval_episodes=3, max_episode_steps=2000, ppo=_ATARI_PPO),
-        drex=dict(rollouts_per_level=2, max_episode_steps=2000),
     )
 
 
@@ -422,47 +434,78 @@ def _paper(task: Task) -> dict[str, Any]:
 _PRESET_BUILDERS = {"smoke": _smoke, "small": _small, "paper": _paper}
 
 
+def _preset_data(name: str, task_name: str) -> dict[str, Any]:
+    """The preset's values as a (partial) config dict: the core's builder, then each method's ``preset_values``."""
+    if name not in _PRESET_BUILDERS:
+        raise ConfigError(unknown_name("preset", name, PRESETS))
+    from genil.registry import REGISTRY, method_class
+
+    task = get_task(task_name)
+    data: dict[str, Any] = {"preset": name, "task": task_name, **_PRESET_BUILDERS[name](task)}
+    for method in REGISTRY:
+        values = getattr(method_class(method), "preset_values", None)
+        for section, fields in (values(name, task) if values else {}).items():
+            if section in data:
+                raise ConfigError(f"method {method!r} sets preset values of section {section!r}, which are set "
+                                  "elsewhere already; one owner sets a section's presets")
+            data[section] = fields
+    return data
+
+
 def preset(name: str, task_name: str) -> ExperimentConfig:
     """The named preset resolved for a task's domain."""
-    if name not in _PRESET_BUILDERS:
-        raise ConfigError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
-    task = get_task(task_name)
-    sections = _PRESET_BUILDERS[name](task)
-    return from_dict(ExperimentConfig, {"preset": name, "task": task_name, **sections}, "config", defaults=True)
+    return resolve_config(name, task_name)
+
+
+def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
+    """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
+    data = _apply_overrides(_preset_data(preset_name, task_name), overrides)
+    return from_dict(ExperimentConfig, data, "config", defaults=True)
 
 
 def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
-    """Apply ``section.field=value`` (or ``section.sub.field=value``) strings.
+    """``config`` with ``section.field=value`` strings applied (see :func:`_apply_overrides`)."""
+    return ExperimentConfig.from_dict(_apply_overrides(to_dict(config), overrides))
+
+
+def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:
+    """Apply ``section.field=value`` (or ``section.sub.field=value``) strings to a config dict (a new one).
 
     Values are parsed by the field's annotated type: int, float, bool
     (true/false/1/0), str, ``None``/``none`` for optional fields, and
     comma-separated tuples. Unknown names raise :class:`ConfigError`.
     """
-    data = to_dict(config)
+    data = copy.deepcopy(data)
+    sections = section_types()
     given: dict[str, str] = {}
     for item in overrides:
         key, sep, raw = item.partition("=")
+        key, raw = key.strip(), raw.strip()
         if not sep or not key:
             raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
-        if key.strip() in given:  # which one wins would depend on the order, and the variant label hides it
-            raise ConfigError(f"override {key.strip()} is given twice ({given[key.strip()]!r} and {raw.strip()!r}); give it once")
-        given[key.strip()] = raw.strip()
-        path = key.strip().split(".")
-        cls: Any = ExperimentConfig
-        node = data
-        for depth, name in enumerate(path):
+        if key in given:  # which one wins would depend on the order, and the variant label hides it
+            raise ConfigError(f"override {key} is given twice ({given[key]!r} and {raw!r}); give it once")
+        given[key] = raw
+        path = key.split(".")
+        if path[0] not in sections:
+            raise ConfigError(f"override {key!r}: config has no section {path[0]!r} (sections: {', '.join(sections)})")
+        if len(path) == 1:
+            raise ConfigError(f"override {key!r}: {path[0]!r} is a section; name a field, e.g. {path[0]}.<field>=value")
+        cls: Any = sections[path[0]]
+        node = data.setdefault(path[0], {})
+        for depth, name in enumerate(path[1:], start=1):
             hints = typing.get_type_hints(cls)
             if name not in hints:
                 known = ", ".join(f.name for f in dataclasses.fields(cls))
-                raise ConfigError(f"override {key!r}: {'.'.join(path[:depth]) or 'config'} has no field {name!r} (fields: {known})")
+                raise ConfigError(f"override {key!r}: {'.'.join(path[:depth])} has no field {name!r} (fields: {known})")
             if depth == len(path) - 1:
-                node[name] = _parse_value(raw.strip(), hints[name], key)
+                node[name] = _parse_value(raw, hints[name], key)
             else:
                 cls = hints[name]
                 if not dataclasses.is_dataclass(cls):
                     raise ConfigError(f"override {key!r}: {name!r} is a value, not a section")
-                node = node[name]
-    return ExperimentConfig.from_dict(data)
+                node = node.setdefault(name, {})
+    return data
 
 
 # ----------------------------------------------------------------------------
@@ -470,6 +513,8 @@ def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) ->
 
 
 def to_dict(obj: Any) -> Any:
+    if isinstance(obj, ExperimentConfig):
+        return {"preset": obj.preset, "task": obj.task, **{n: to_dict(v) for n, v in obj.sections().items()}}
     if dataclasses.is_dataclass(obj):
         return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (tuple, list)):
@@ -485,21 +530,25 @@ def from_dict(cls: type, data: Any, where: str, *, defaults: bool = False) -> An
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
+    if cls is ExperimentConfig:
+        hints: dict[str, Any] = {"preset": str, "task": str, **section_types()}
+    else:
+        hints = typing.get_type_hints(cls)
+        hints = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(hints)
     if unknown:
-        raise ConfigError(f"{where} has unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+        raise ConfigError(f"{where} has unknown field(s) {sorted(unknown)}; known: {sorted(hints)}")
     kwargs = {}
-    for name in names:
+    for name, hint in hints.items():
         if name not in data:
             if defaults:
-                hint = hints[name]
                 if dataclasses.is_dataclass(hint):
                     kwargs[name] = from_dict(hint, {}, f"{where}.{name}", defaults=True)
                 continue
             raise ConfigError(f"{where} is missing field {name!r}")
-        kwargs[name] = _coerce(data[name], hints[name], f"{where}.{name}", defaults)
+        kwargs[name] = _coerce(data[name], hint, f"{where}.{name}", defaults)
+    if cls is ExperimentConfig:
+        kwargs["methods"] = {name: kwargs.pop(name) for name in list(kwargs) if name not in ("preset", "task", *CORE_SECTIONS)}
     try:
         return cls(**kwargs)
     except ConfigError as error:

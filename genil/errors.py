@@ -6,6 +6,9 @@ never a traceback; anything else is a bug and keeps its traceback.
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Sequence
+
 
 class GenilError(Exception):
     """An error caused by user input (a file, a flag, a config value)."""
@@ -26,3 +29,10 @@ def require(condition: bool, field: str, message: str) -> None:
     """
     if not condition:
         raise ConfigError(f"{field} {message}")
+
+
+def unknown_name(kind: str, name: str, known: Sequence[str]) -> str:
+    """``unknown <kind> 'x' (did you mean 'y'?); choose one of: ...``: the one wording for a bad name."""
+    close = difflib.get_close_matches(name, known, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"unknown {kind} {name!r}{hint}; choose one of: {', '.join(known)}"

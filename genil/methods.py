@@ -20,7 +20,11 @@ views show them apart, never ranked with the methods.
 The registry (:mod:`genil.registry`, re-exported here) maps names to
 ``module:Class`` strings resolved on first use, so ``genil`` never imports
 ``baselines``. A new method is one file with a class like :class:`GenIL` plus
-one line in :data:`~genil.registry.REGISTRY`.
+one line in :data:`~genil.registry.REGISTRY`: the class owns its config
+(``config_sections``: section name -> frozen dataclass, which becomes part of
+every :class:`~genil.config.ExperimentConfig` and takes ``--set
+section.field=value``) and its presets (``preset_values(preset, task)``:
+section -> field values for that preset size and task).
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ from genil.cloning import ClonedPolicy
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations, StateOnlyDemos
 from genil.errors import DataError
-from genil.genetic import breed, initial_ranked_set
+from genil.genetic import GeneticConfig, breed, initial_ranked_set
 from genil.progress import Log
 from genil.ranking import RankedSet, sample_snippet_pairs
 from genil.registry import CALIBRATION, REGISTRY, get_method  # noqa: F401  (re-exported: the public names)
@@ -104,7 +108,12 @@ def load_learned(directory: Path, report: dict[str, Any]) -> Learned | None:
 
 
 class Method(Protocol):
-    """What every method implements."""
+    """What every method implements.
+
+    Optional, for a method with its own knobs: ``config_sections: ClassVar[dict[str, type]]``
+    (its config dataclasses by section name) and ``preset_values(preset: str, task: Task) ->
+    dict[str, dict]`` (their values per preset; absent fields keep the dataclass defaults).
+    """
 
     name: ClassVar[str]
     observation_only: ClassVar[bool]
@@ -149,6 +158,16 @@ class GenIL:
     name = "genil"
     observation_only = True
     sections = ("genetic", "snippets", "reward")
+    config_sections: ClassVar[dict[str, type]] = {"genetic": GeneticConfig}
+
+    @staticmethod
+    def preset_values(preset: str, task: Task) -> dict[str, dict[str, Any]]:
+        """``smoke`` breeds fewer offspring; ``small`` and ``paper`` use the paper's GA (the dataclass defaults)."""
+        if preset != "smoke":
+            return {}
+        if task.domain == "mujoco":
+            return {"genetic": dict(n_offspring=12, n_ranks=6, crossover_step=9)}
+        return {"genetic": dict(n_offspring=6, n_ranks=4, crossover_step=9)}
 
     def fit(self, demos: StateOnlyDemos, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
         ranked, genetic_log = breed(initial_ranked_set(demos.bad, demos.good, config.genetic), config.genetic, rng)

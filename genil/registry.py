@@ -2,16 +2,21 @@
 
 Kept apart from :mod:`genil.methods` so that views (reports, figures) can
 order method names without importing torch. A new method is one file plus one
-line here.
+line here: its class declares its config sections (``config_sections``) and
+their preset values (``preset_values``), which :mod:`genil.config` collects
+from here; the CLI's default ``--methods`` are :func:`method_names`.
 """
 
 from __future__ import annotations
 
-import difflib
+import functools
 import importlib
 from typing import Any
 
-from genil.errors import GenilError
+from genil.errors import GenilError, unknown_name
+
+PRESETS: tuple[str, ...] = ("smoke", "small", "paper")
+"""The preset sizes, smallest first (their values: :mod:`genil.config`)."""
 
 REGISTRY: dict[str, str] = {
     "genil": "genil.methods:GenIL",
@@ -25,11 +30,28 @@ CALIBRATION: tuple[str, ...] = ("oracle", "random_reward")
 """Reference "methods" for reading policy scores; shown apart from the methods, never ranked."""
 
 
-def get_method(name: str) -> Any:
-    """Instantiate a registered method (a :class:`genil.methods.Method`); unknown names get the list (and a close match)."""
+def method_names() -> list[str]:
+    """The registered methods that are ranked (not :data:`CALIBRATION`), in registry order."""
+    return [name for name in REGISTRY if name not in CALIBRATION]
+
+
+@functools.cache
+def method_class(name: str) -> type:
+    """The class a registered name points to; unknown names get the list (and a close match)."""
     if name not in REGISTRY:
-        close = difflib.get_close_matches(name, REGISTRY, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise GenilError(f"unknown method {name!r}{hint}; choose one of: {', '.join(REGISTRY)}")
+        raise GenilError(unknown_name("method", name, list(REGISTRY)))
     module_name, class_name = REGISTRY[name].split(":")
-    return getattr(importlib.import_module(module_name), class_name)()
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def get_method(name: str) -> Any:
+    """Instantiate a registered method (a :class:`genil.methods.Method`)."""
+    return method_class(name)()
+
+
+def register(name: str, target: str) -> None:
+    """Add (or repoint) ``name -> "module:Class"`` at run time, e.g. a method kept outside this repository."""
+    if ":" not in target:
+        raise GenilError(f"method {name!r}: target {target!r} must look like 'package.module:Class'")
+    REGISTRY[name] = target
+    method_class.cache_clear()

@@ -40,7 +40,7 @@ import numpy as np
 import pandas as pd
 
 from genil.errors import DataError
-from genil.registry import CALIBRATION, REGISTRY
+from genil.registry import CALIBRATION, PRESETS, REGISTRY
 from genil.results import RUNS_FILE, describe_available, load_runs, table_path
 from genil.seeding import make_rng
 from genil.stats import AGGREGATE, bootstrap_ci, compare_by_task, iqm, stratified_bootstrap_ci
@@ -57,7 +57,6 @@ BOARD_METRICS = (*CORRELATIONS, *BEYOND_DEMO)
 N_RESAMPLES = 2000
 CONFIDENCE = 0.95
 LEADERBOARD_FILE = "LEADERBOARD.md"
-PRESET_ORDER = ("smoke", "small", "paper")
 MISSING = "—"
 
 
@@ -223,7 +222,7 @@ def _natural(text: str) -> list[str | int]:
 
 def _presets(results_dir: Path, preset: str) -> list[str]:
     found = [p.parent.name for p in Path(results_dir).glob(f"*/{RUNS_FILE}")]
-    return _ordered({*found, preset}, PRESET_ORDER)
+    return _ordered({*found, preset}, PRESETS)
 
 
 def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, calibrated: pd.DataFrame,

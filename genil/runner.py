@@ -35,11 +35,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from genil.config import ExperimentConfig, preset, to_dict, with_overrides
+from genil.arguments import STAGES
+from genil.config import ExperimentConfig, resolve_config, to_dict
 from genil.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE, IDENTITY, curve_rows
 from genil.data import DemoSet
 from genil.demos import demos_key, load_or_create_demos
-from genil.errors import GenilError
+from genil.errors import GenilError, unknown_name
 from genil.imports import load_imported_demos
 from genil.methods import Learned, LearnedPolicy, LearnedReward, get_method, load_learned
 from genil.metrics import BEYOND_DEMO_KEYS, extrapolation_metrics, normalise_returns
@@ -52,12 +53,12 @@ from genil.store import content_hash, write_json, write_text
 from genil.tasks import get_task
 from genil.variants import check_variant, register_variant
 
-STAGES = ("extrapolation", "policy", "all")
-
 
 def check_stage(stage: str) -> None:
     if stage not in STAGES:
-        raise GenilError(f"unknown stage {stage!r}; choose one of: {', '.join(STAGES)}")
+        raise GenilError(unknown_name("stage", stage, STAGES))
+
+
 RUN_CODE_VERSION = 1
 PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "numpy", "optuna", "pandas", "scipy")
 
@@ -86,7 +87,7 @@ class RunSpec:
             raise GenilError(f"demonstrator seed {self.demonstrator} of {self.task} is negative; give one >= 0")
 
     def config(self) -> ExperimentConfig:
-        return with_overrides(preset(self.preset, self.task), self.overrides)
+        return resolve_config(self.preset, self.task, self.overrides)
 
     def resolved(self, config: ExperimentConfig) -> RunSpec:
         """This spec with its demonstrator seed filled in from ``config`` when it was left to the default."""

@@ -24,7 +24,7 @@ from typing import Literal
 import gymnasium as gym
 import numpy as np
 
-from genil.errors import GenilError
+from genil.errors import GenilError, unknown_name
 
 ATARI_FRAME_SKIP = 4
 ATARI_FRAME_STACK = 4
@@ -143,4 +143,4 @@ def get_task(name: str) -> Task:
     try:
         return TASKS[name]
     except KeyError:
-        raise GenilError(f"unknown task {name!r}; choose one of: {', '.join(TASKS)}") from None
+        raise GenilError(unknown_name("task", name, list(TASKS))) from None

@@ -7,7 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from genil.cli import DEFAULT_RESULTS, guarded
+from genil.arguments import Parser, add_preset, add_results_dir
+from genil.cli import guarded
 from genil.errors import DataError
 from paper_figures import demonstrators, figure3, figure4, figure5, table1
 
@@ -15,11 +16,12 @@ OUTPUTS = ("table1", "figure3", "figure4", "figure5", "demonstrators", "all")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m paper_figures", description=__doc__.splitlines()[0])
+    parser = Parser(prog="python -m paper_figures", description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=OUTPUTS, help="which output (all: every one the results support)")
-    parser.add_argument("--preset", default="smoke", help="smoke | small | paper (default: smoke)")
-    parser.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS, help="tidy results tables (default: results/)")
+    add_preset(parser)
+    add_results_dir(parser)
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: paper_figures/<preset>/)")
+    # Not checked against the registries: the tables say what exists, and the error lists it.
     parser.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: every task with results)")
     parser.add_argument("--methods", nargs="+", default=None, help="table1, figure3, figure5: only these methods (default: all)")
     parser.add_argument("--steps", nargs="+", type=int, default=None, help="figure4: only these crossover steps")
@@ -27,11 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    out = args.out or Path("paper_figures") / args.preset
-    common = dict(tasks=args.tasks)
-
     def run() -> int:
+        args = build_parser().parse_args(argv)
+        out = args.out or Path("paper_figures") / args.preset
+        common = dict(tasks=args.tasks)
         paths: list[Path] = []
         if args.what in ("table1", "all"):
             paths += table1.write(args.results_dir, args.preset, out, methods=args.methods, **common)

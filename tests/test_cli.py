@@ -51,5 +51,13 @@ def test_module_entry_point_reports_errors_without_traceback(tmp_path):
         capture_output=True, text=True,
     )
     assert result.returncode == 2
-    assert result.stderr.strip().startswith("error: unknown task 'halfchetah'")
+    assert result.stderr.strip().startswith("error: argument --task: unknown task 'halfchetah' (did you mean 'halfcheetah'?)")
     assert "Traceback" not in result.stderr
+
+
+def test_argument_names_match_the_registries():
+    from genil.arguments import STAGES, TASK_NAMES
+    from genil.runner import STAGES as RUN_STAGES
+    from genil.tasks import TASKS
+
+    assert TASK_NAMES == tuple(TASKS) and STAGES is RUN_STAGES

@@ -170,10 +170,11 @@ def test_views_do_not_import_torch() -> None:
 
     modules = ["paper_figures.__main__", "paper_figures.table1", "paper_figures.figure3", "paper_figures.figure4",
                "paper_figures.figure5", "paper_figures.demonstrators", "genil.reports"]
-    code = f"import sys; import {', '.join(modules)}; print('torch' in sys.modules)"
+    code = (f"import sys; import {', '.join(modules)}; from genil.cli import build_parser; build_parser(); "
+            "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parent.parent)
-    assert out.stdout.strip() == "False", "a view imported torch"
+    assert out.stdout.strip() == "False", "a view or the argument parser imported torch"
 
 
 def test_figure3_marks_the_reward_probes(smoke_results, tmp_path, monkeypatch) -> None:
