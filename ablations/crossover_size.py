@@ -4,9 +4,11 @@ Runs GenIL once per (task, step K, seed) with the override
 ``genetic.crossover_step=K`` through the run grid (cached by content and
 resumable: a finished cell is skipped, a killed one resumes), so its tidy
 rows land in ``results/<preset>/runs.parquet`` under variant
-``genetic.crossover_step=K``; then draws Figure 4 from those rows. With no
-options: HalfCheetah, steps 1 3 9 27, seeds 0 1 2, preset ``smoke``, a few
-minutes on 2 cores (the demonstrator is trained once and cached).
+``genetic.crossover_step=K``; then prints the per-step summary of those rows
+(:func:`per_seed`). Figure 4 is drawn from the same rows by ``python -m
+paper_figures figure4``. With no options: HalfCheetah, steps 1 3 9 27, seeds
+0 1 2, preset ``smoke``, a few minutes on 2 cores (the demonstrator is trained
+once and cached).
 """
 
 from __future__ import annotations
@@ -16,20 +18,59 @@ import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+import pandas as pd
 
 from genil.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
 from genil.cli import guarded
-from genil.grid import GridOptions, expand, run_grid
-from genil.runner import RunSpec
-from paper_figures import figure4
+from genil.errors import DataError
+from genil.reports import load_metric
+from genil.results import describe_available
+from genil.variants import variant_label
+
+if TYPE_CHECKING:
+    from genil.runner import RunSpec
 
 DEFAULT_STEPS = (1, 3, 9, 27)
+FIELD = "genetic.crossover_step"
+METHOD = "genil"
+METRIC = "return_mean"
+
+
+def variant(step: int) -> str:
+    """The override of one crossover step size, and the variant label of its rows."""
+    return variant_label([f"{FIELD}={step}"])
 
 
 def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str) -> list[RunSpec]:
     """GenIL cells of the grid: one override and variant ``genetic.crossover_step=K`` per step."""
+    from genil.grid import expand  # here, not at the top: Figure 4 imports this module and must not import torch
+
     return [spec for step in steps
-            for spec in expand(tasks, [figure4.METHOD], seeds, preset, [figure4.variant(step)], figure4.variant(step))]
+            for spec in expand(tasks, [METHOD], seeds, preset, [f"{FIELD}={step}"], variant(step))]
+
+
+def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
+             steps: Sequence[int] | None = None) -> pd.DataFrame:
+    """One row per (task, step, demonstrator, seed) unit: ``mean_return`` and ``model_std`` (ddof=1) over PPO
+    models, ``n_models``."""
+    rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=[METHOD], variant=None)
+    prefix = f"{FIELD}="
+    rows = rows[rows["variant"].str.startswith(prefix)].copy()
+    if rows.empty:
+        raise DataError(f"no {prefix}K variants of {METHOD!r} in preset {preset!r}; "
+                        f"run `python -m ablations.crossover_size --preset {preset}` first")
+    rows["step"] = rows["variant"].str.removeprefix(prefix).astype(int)
+    missing = sorted(set(steps or ()) - set(rows["step"]))
+    if missing:
+        present = "; ".join(f"{t}: {sorted(map(int, g['step'].unique()))}" for t, g in rows.groupby("task"))
+        raise DataError(f"no {METHOD!r} results for crossover step(s) {missing} in preset {preset!r}; "
+                        f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
+    if steps:
+        rows = rows[rows["step"].isin(steps)]
+    grouped = rows.groupby(["task", "step", "demonstrator", "seed"])["value"]
+    return grouped.agg(mean_return="mean", model_std="std", n_models="size").reset_index()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +80,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     add_stage(parser, "all")  # Figure 4 needs the policy stage
     parser.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
-    parser.add_argument("--out", type=Path, default=None, help="Figure 4 folder (default: paper_figures/<preset>/)")
     add_run_options(parser)
     return parser
 
@@ -47,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     def run() -> int:
         import torch
+
+        from genil.grid import GridOptions, run_grid
 
         args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))
@@ -57,15 +99,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.stage == "extrapolation":
             print(f"ran {len(cells)} cells; Figure 4 needs the policy stage (--stage policy or all)")
             return 0
-        summary = figure4.per_seed(args.results_dir, args.preset, tasks=args.tasks, steps=args.steps)
+        summary = per_seed(args.results_dir, args.preset, tasks=args.tasks, steps=args.steps)
         table = summary.groupby(["task", "step"]).agg(
             seeds=("seed", "size"), mean_return=("mean_return", "mean"), sd_across_seeds=("mean_return", "std"),
             mean_model_std=("model_std", "mean"),
         )
         print(table.to_string(float_format="%.2f"))
-        out = args.out or Path("paper_figures") / args.preset
-        for path in figure4.draw(args.results_dir, args.preset, out, tasks=args.tasks, steps=args.steps):
-            print(path)
+        print(f"Figure 4: python -m paper_figures figure4 --preset {args.preset} --results-dir {args.results_dir}")
         return 0
 
     return guarded(run)

@@ -14,11 +14,13 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from genil.config import ExperimentConfig, preset, to_dict
 from genil.errors import ConfigError, DataError
 from genil.store import locked, write_json
+
+if TYPE_CHECKING:
+    from genil.config import ExperimentConfig
 
 VARIANTS_FILE = "variants.json"
 
@@ -41,6 +43,8 @@ def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
 
 def changes(config: ExperimentConfig) -> dict[str, Any]:
     """``section.field -> value`` of every field that differs from the preset's own config (JSON values)."""
+    from genil.config import preset, to_dict  # here: views import variant_label and must not import torch
+
     mine, base = _flat(to_dict(config)), _flat(to_dict(preset(config.preset, config.task)))
     return {name: value for name, value in sorted(mine.items()) if base.get(name) != value}
 

@@ -1,7 +1,8 @@
 """Figure 4: GenIL policy performance against the GA's crossover step size.
 
 Reads the ablation rows of variant ``genetic.crossover_step=K`` (written by
-``python -m ablations.crossover_size``). Per task: the mean over seeds of
+``python -m ablations.crossover_size``, whose :func:`~ablations.crossover_size.per_seed`
+summarises them). Per task: the mean over seeds of
 each seed's mean true return (over its PPO models), with a ± 1 sd band across
 seeds (the paper's "trials"); on the right axis the mean over seeds of the
 within-seed sample std across PPO models (the paper's "five models of each
@@ -18,41 +19,9 @@ import pandas as pd
 import seaborn as sns
 from matplotlib.ticker import FixedLocator, NullLocator
 
-from genil.errors import DataError
-from genil.reports import load_metric, order_tasks
-from genil.results import describe_available
+from ablations.crossover_size import METHOD, per_seed
+from genil.reports import order_tasks
 from paper_figures import style
-
-FIELD = "genetic.crossover_step"
-METHOD = "genil"
-METRIC = "return_mean"
-
-
-def variant(step: int) -> str:
-    """The tidy-table variant (and config override) of one crossover step size."""
-    return f"{FIELD}={step}"
-
-
-def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
-             steps: Sequence[int] | None = None) -> pd.DataFrame:
-    """One row per (task, step, demonstrator, seed) unit: ``mean_return`` and ``model_std`` (ddof=1) over PPO
-    models, ``n_models``."""
-    rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=[METHOD], variant=None)
-    prefix = f"{FIELD}="
-    rows = rows[rows["variant"].str.startswith(prefix)].copy()
-    if rows.empty:
-        raise DataError(f"no {prefix}K variants of {METHOD!r} in preset {preset!r}; "
-                        f"run `python -m ablations.crossover_size --preset {preset}` first")
-    rows["step"] = rows["variant"].str.removeprefix(prefix).astype(int)
-    missing = sorted(set(steps or ()) - set(rows["step"]))
-    if missing:
-        present = "; ".join(f"{t}: {sorted(map(int, g['step'].unique()))}" for t, g in rows.groupby("task"))
-        raise DataError(f"no {METHOD!r} results for crossover step(s) {missing} in preset {preset!r}; "
-                        f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
-    if steps:
-        rows = rows[rows["step"].isin(steps)]
-    grouped = rows.groupby(["task", "step", "demonstrator", "seed"])["value"]
-    return grouped.agg(mean_return="mean", model_std="std", n_models="size").reset_index()
 
 
 def task_figure(mine: pd.DataFrame, task: str, preset: str) -> plt.Figure:

@@ -111,14 +111,16 @@ def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos, halfcheetah_de
     """
     from ablations import crossover_size
     from genil.grid import GridOptions, expand, run_grid
+    from paper_figures.__main__ import main as figures_main
 
     results = tmp_path_factory.mktemp("smoke_results")
     figures = tmp_path_factory.mktemp("smoke_figures")
     specs = expand(["halfcheetah"], ["genil", "trex", "drex", "bc"], [0, 1], "smoke")
     run_grid(specs, GridOptions(stage="all", results_dir=results, cache_dir=cache_dir, quiet=True))
     argv = ["--steps", "3", "9", "--seeds", "0", "1", "--results-dir", str(results), "--cache-dir", str(cache_dir),
-            "--out", str(figures), "--quiet"]
+            "--quiet"]
     assert crossover_size.main(argv) == 0
+    assert figures_main(["figure4", "--preset", "smoke", "--results-dir", str(results), "--out", str(figures)]) == 0
     return SmokeResults(results, cache_dir, argv, figures)
 
 

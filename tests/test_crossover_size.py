@@ -1,4 +1,4 @@
-"""``python -m ablations.crossover_size``: grid cells, tidy variant rows, caching, Figure 4."""
+"""``python -m ablations.crossover_size``: grid cells, tidy variant rows, caching; Figure 4 drawn from its rows."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def test_rerun_is_cached(smoke_results, capsys) -> None:
     before = pd.read_parquet(table)
     assert crossover_size.main(smoke_results.crossover_argv) == 0
     out = capsys.readouterr().out
-    assert "mean_model_std" in out and out.strip().endswith("figure4_halfcheetah_smoke.pdf")
+    assert "mean_model_std" in out and out.strip().splitlines()[-1].startswith("Figure 4: python -m paper_figures figure4")
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing refitted or retrained
     pd.testing.assert_frame_equal(pd.read_parquet(table), before)
 
