@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from genil.checks import bounded, check_fields
 from genil.cloning import BCConfig, train_bc
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations
@@ -39,24 +40,14 @@ class DrexConfig:
     continuous ones). Less noise ranks higher.
     """
 
-    noise_levels: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.02)
-    rollouts_per_level: int = 5
-    max_episode_steps: int | None = None
+    noise_levels: tuple[float, ...] = bounded((1.0, 0.75, 0.5, 0.25, 0.02), ge=0, le=1)
+    rollouts_per_level: int = bounded(5, ge=1)
+    max_episode_steps: int | None = bounded(None, ge=1)
 
     def __post_init__(self) -> None:
+        check_fields(self, "drex")
         require(len(self.noise_levels) >= 2, "drex.noise_levels", "needs at least 2 levels")
-        require(
-            all(0 <= eps <= 1 for eps in self.noise_levels),
-            "drex.noise_levels",
-            f"must all lie in [0, 1], got {self.noise_levels}",
-        )
         require(len(set(self.noise_levels)) == len(self.noise_levels), "drex.noise_levels", "must be distinct")
-        require(self.rollouts_per_level >= 1, "drex.rollouts_per_level", f"must be >= 1, got {self.rollouts_per_level}")
-        require(
-            self.max_episode_steps is None or self.max_episode_steps >= 1,
-            "drex.max_episode_steps",
-            f"must be >= 1 or None, got {self.max_episode_steps}",
-        )
 
 
 class DREX:

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import types
 import typing
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from genil.checks import bounded, check_fields
 from genil.errors import ConfigError, require, unknown_name
 from genil.ranking import SnippetConfig
 from genil.registry import PRESETS
@@ -31,9 +31,6 @@ from genil.tasks import Task, get_task
 MIN_EVALUATION_STEPS = 10
 
 
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
 REWARD_SCALINGS = ("return_std", "step_std_clip", "none")
 
 
@@ -41,29 +38,18 @@ REWARD_SCALINGS = ("return_std", "step_std_clip", "none")
 class PPOConfig:
     """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn)."""
 
-    n_steps: int = 2048
-    batch_size: int = 64
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
+    n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")
+    batch_size: int = bounded(64, ge=2, why="(SB3 normalises advantages per batch)")
+    n_epochs: int = bounded(10, ge=1)
+    learning_rate: float = bounded(3e-4, gt=0)
+    gamma: float = bounded(0.99, gt=0, le=1)
+    gae_lambda: float = bounded(0.95, ge=0, le=1)
+    clip_range: float = bounded(0.2, gt=0)
+    ent_coef: float = bounded(0.0, ge=0)
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
 
     def __post_init__(self) -> None:
-        for name in ("n_steps", "batch_size", "n_epochs"):
-            require(getattr(self, name) >= 1, f"ppo.{name}", f"must be >= 1, got {getattr(self, name)}")
-        # SB3 asserts both after the fit otherwise (advantages are normalised per minibatch).
-        require(self.batch_size >= 2, "ppo.batch_size", f"must be >= 2 (SB3 normalises advantages per batch), got {self.batch_size}")
-        require(self.n_steps >= 2, "ppo.n_steps", f"must be >= 2 (a rollout needs more than one step), got {self.n_steps}")
-        for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef", "log_std_init"):
-            require(_finite(getattr(self, name)), f"ppo.{name}", f"must be a finite number, got {getattr(self, name)}")
-        require(self.learning_rate > 0, "ppo.learning_rate", f"must be > 0, got {self.learning_rate}")
-        require(0 < self.gamma <= 1, "ppo.gamma", f"must be in (0, 1], got {self.gamma}")
-        require(0 <= self.gae_lambda <= 1, "ppo.gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
-        require(self.clip_range > 0, "ppo.clip_range", f"must be > 0, got {self.clip_range}")
-        require(self.ent_coef >= 0, "ppo.ent_coef", f"must be >= 0, got {self.ent_coef}")
+        check_fields(self, "ppo")
 
 
 @dataclass(frozen=True)
@@ -87,44 +73,26 @@ class DemoConfig:
     change what one demonstrator is, so they are not part of its cache key.
     """
 
-    n_demonstrators: int = 5
-    n_envs: int = 1
-    updates: int = 480  # the paper's 1M steps are 488 updates; its last checkpoint (every 20) is 480
-    checkpoint_every: int = 20
+    n_demonstrators: int = bounded(5, ge=1)
+    n_envs: int = bounded(1, ge=1)
+    updates: int = bounded(480, ge=1)  # the paper's 1M steps are 488 updates; its last checkpoint (every 20) is 480
+    checkpoint_every: int = bounded(20, ge=1)
     bad_checkpoint: int = 40
     good_checkpoint: int = 220
     unseen_checkpoints: tuple[int, ...] = (20, 60, 100, 140, 180, 260, 300, 340, 380, 420, 460, 480)
-    episodes_per_checkpoint: int = 1
-    max_episode_steps: int | None = None
+    episodes_per_checkpoint: int = bounded(1, ge=1)
+    max_episode_steps: int | None = bounded(None, ge=1)
     normalize: bool = True
-    min_room_above_good: float = 1.0
+    min_room_above_good: float = bounded(1.0, ge=0)
     misordered: Literal["error", "warn"] = "error"
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
-        require(self.n_demonstrators >= 1, "demos.n_demonstrators", f"must be >= 1, got {self.n_demonstrators}")
-        require(
-            math.isfinite(self.min_room_above_good) and self.min_room_above_good >= 0,
-            "demos.min_room_above_good",
-            f"must be a finite number >= 0, got {self.min_room_above_good}",
-        )
-        require(self.n_envs >= 1, "demos.n_envs", f"must be >= 1, got {self.n_envs}")
-        require(self.updates >= 1, "demos.updates", f"must be >= 1, got {self.updates}")
-        require(self.checkpoint_every >= 1, "demos.checkpoint_every", f"must be >= 1, got {self.checkpoint_every}")
+        check_fields(self, "demos")
         require(
             self.updates % self.checkpoint_every == 0,
             "demos.updates",
             f"must be a multiple of demos.checkpoint_every ({self.checkpoint_every}), got {self.updates}",
-        )
-        require(
-            self.episodes_per_checkpoint >= 1,
-            "demos.episodes_per_checkpoint",
-            f"must be >= 1, got {self.episodes_per_checkpoint}",
-        )
-        require(
-            self.max_episode_steps is None or self.max_episode_steps >= 1,
-            "demos.max_episode_steps",
-            f"must be >= 1 or None, got {self.max_episode_steps}",
         )
         require(
             self.bad_checkpoint < self.good_checkpoint,
@@ -185,39 +153,20 @@ class PolicyConfig:
     ``python -m ablations.policy_settings``).
     """
 
-    updates: int = 480
-    n_envs: int = 1
-    n_models: int = 5
-    eval_episodes: int = 10
-    reward_scaling: str = "return_std"
-    control_cost_weight: float = 0.0
-    alive_bonus: float = 0.0
+    updates: int = bounded(480, ge=1)
+    n_envs: int = bounded(1, ge=1)
+    n_models: int = bounded(5, ge=1)
+    eval_episodes: int = bounded(10, ge=1)
+    reward_scaling: str = bounded("return_std", choices=REWARD_SCALINGS)
+    control_cost_weight: float = bounded(0.0, ge=0)
+    alive_bonus: float = bounded(0.0)
     normalize_observations: bool = False
-    max_episode_steps: int | None = None
+    max_episode_steps: int | None = bounded(None, ge=MIN_EVALUATION_STEPS,
+                                            why="(a shorter evaluation measures next to nothing)")
     ppo: PPOConfig = field(default_factory=PPOConfig)
 
     def __post_init__(self) -> None:
-        for name in ("updates", "n_envs", "n_models", "eval_episodes"):
-            require(getattr(self, name) >= 1, f"policy.{name}", f"must be >= 1, got {getattr(self, name)}")
-        require(
-            self.control_cost_weight >= 0,
-            "policy.control_cost_weight",
-            f"must be >= 0, got {self.control_cost_weight}",
-        )
-        require(_finite(self.control_cost_weight), "policy.control_cost_weight",
-                f"must be a finite number, got {self.control_cost_weight}")
-        require(
-            self.reward_scaling in REWARD_SCALINGS,
-            "policy.reward_scaling",
-            f"must be one of {', '.join(REWARD_SCALINGS)}, got {self.reward_scaling!r}",
-        )
-        require(math.isfinite(self.alive_bonus), "policy.alive_bonus", f"must be a finite number, got {self.alive_bonus}")
-        require(
-            self.max_episode_steps is None or self.max_episode_steps >= MIN_EVALUATION_STEPS,
-            "policy.max_episode_steps",
-            f"must be >= {MIN_EVALUATION_STEPS} (a shorter evaluation measures next to nothing) or None, "
-            f"got {self.max_episode_steps}",
-        )
+        check_fields(self, "policy")
 
     @property
     def steps_per_update(self) -> int:

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from genil.errors import ConfigError, DataError, require
+from genil.checks import bounded, check_fields
+from genil.errors import ConfigError, DataError
 from genil.ranking import RankedSet, RankedTrajectory
 
 
@@ -45,32 +46,16 @@ class GeneticSelectionError(ConfigError):
 class GeneticConfig:
     """GA hyper-parameters (paper values as defaults); ``R = n_ranks``, ``K = n_offspring``."""
 
-    n_offspring: int = 12
-    n_ranks: int = 6
-    crossover_step: int = 9
-    p_crossover: float = 0.9
-    p_mutation: float = 0.05
-    interval_halfwidth: float = 0.25
-    max_attempts: int = 20000
+    n_offspring: int = bounded(12, ge=1)
+    n_ranks: int = bounded(6, ge=2)
+    crossover_step: int = bounded(9, ge=1)
+    p_crossover: float = bounded(0.9, ge=0, le=1)
+    p_mutation: float = bounded(0.05, ge=0, le=1)
+    interval_halfwidth: float = bounded(0.25, gt=0, le=0.5, why="(so that the intervals [k - h, k + h] do not overlap)")
+    max_attempts: int = bounded(20000, ge=1)
 
     def __post_init__(self) -> None:
-        for name, low in (("n_offspring", 1), ("n_ranks", 2), ("crossover_step", 1), ("max_attempts", 1)):
-            value = getattr(self, name)
-            is_int = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-            require(is_int and value >= low, f"genetic.{name}", f"must be an integer >= {low}, got {value!r}")
-        for name in ("p_crossover", "p_mutation"):
-            value = getattr(self, name)
-            require(
-                _is_real(value) and 0.0 <= value <= 1.0,
-                f"genetic.{name}",
-                f"must be a probability in [0, 1], got {value!r}",
-            )
-        h = self.interval_halfwidth
-        require(
-            _is_real(h) and 0.0 < h <= 0.5,
-            "genetic.interval_halfwidth",
-            f"must be in (0, 0.5] so that the intervals [k - h, k + h] do not overlap, got {h!r}",
-        )
+        check_fields(self, "genetic")
 
     def intervals(self) -> np.ndarray:
         """(R-1, 2) closed selection intervals ``[k - h, k + h]`` for k = 1..R-1, in rank units."""
@@ -230,7 +215,3 @@ def _log(attempts: int, accepted: np.ndarray, rejected: dict[str, int]) -> Genet
         rejected_outside_intervals=rejected["outside_intervals"],
         rejected_quota_full=rejected["quota_full"],
     )
-
-
-def _is_real(value: object) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
