@@ -47,7 +47,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
     from genil.demos import check_order, demos_key, summarise
     from genil.grid import check_unique, make_demo_sets
     from genil.progress import make_log
-    from genil.runner import code_version
+    from genil.provenance import code_version
     from genil.store import check_writable
     from genil.tasks import get_task
 

@@ -23,12 +23,8 @@ Rows then go to the tidy tables in the results directory (see
 from __future__ import annotations
 
 import json
-import platform
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field, replace
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -42,15 +38,16 @@ from genil.data import DemoSet
 from genil.demos import demos_key, load_or_create_demos
 from genil.errors import GenilError, unknown_name
 from genil.imports import load_imported_demos
-from genil.methods import Learned, LearnedPolicy, LearnedReward, get_method, load_learned
+from genil.methods import Learned, LearnedPolicy, LearnedReward, Method, get_method, load_learned
 from genil.metrics import BEYOND_DEMO_KEYS, extrapolation_metrics, normalise_returns
 from genil.probes import probe_results
 from genil.progress import Log, make_log
+from genil.provenance import code_version, environment_info
 from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, check_results, table_path, upsert
 from genil.rl import evaluate, train_policy
 from genil.seeding import derive_seed, make_rng
 from genil.store import content_hash, write_json, write_text
-from genil.tasks import get_task
+from genil.tasks import Task, get_task
 from genil.variants import check_variant, register_variant
 
 
@@ -60,7 +57,6 @@ def check_stage(stage: str) -> None:
 
 
 RUN_CODE_VERSION = 1
-PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "numpy", "optuna", "pandas", "scipy")
 
 
 @dataclass(frozen=True)
@@ -110,42 +106,6 @@ class RunResult:
     cached_stages: list[str] = field(default_factory=list)
 
 
-def code_version() -> str:
-    """The git commit of this checkout (``+dirty`` with local changes), else the package version."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
-        ).stdout.strip()
-        return commit + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        try:
-            return metadata.version("genil-bench")
-        except metadata.PackageNotFoundError:
-            return "unknown"
-
-
-def environment_info() -> dict[str, Any]:
-    import torch
-
-    versions = {}
-    for package in PACKAGES:
-        try:
-            versions[package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            versions[package] = None
-    return {
-        "python": sys.version,
-        "platform": platform.platform(),
-        "torch_threads": torch.get_num_threads(),
-        "packages": versions,
-        "code_version": code_version(),
-    }
-
-
 def run_key(spec: RunSpec, config: ExperimentConfig, imported_sha256: str | None = None) -> str:
     """``imported_sha256``: the demo file's sha256 when ``spec.demos`` names an imported set; ``spec`` resolved."""
     if spec.demonstrator is None:
@@ -184,22 +144,21 @@ def _read_json(path: Path) -> Any | None:
         return None
 
 
-def fit_or_load(spec: RunSpec, config: ExperimentConfig, demo_set: DemoSet, directory: Path, log: Log) -> tuple[Learned, bool]:
-    report = _read_json(directory / "fit.json")
+def fit_or_load(run: RunContext, demo_set: DemoSet, log: Log) -> tuple[Learned, bool]:
+    report = _read_json(run.directory / "fit.json")
     if report is not None:
-        learned = load_learned(directory, report)
+        learned = load_learned(run.directory, report)
         if learned is not None:
             return learned, True
-    if (directory / "fit.json").exists():
-        log(f"{spec.label()}: the cached fit in {directory} is unreadable or incomplete; fitting again")
-    method = get_method(spec.method)
-    task = get_task(spec.task)
-    demos = demo_set.observations_only() if method.observation_only else demo_set.training_view()
+    if (run.directory / "fit.json").exists():
+        log(f"{run.spec.label()}: the cached fit in {run.directory} is unreadable or incomplete; fitting again")
+    spec = run.spec
+    demos = demo_set.observations_only() if run.method.observation_only else demo_set.training_view()
     started = time.perf_counter()
-    learned = method.fit(demos, task, config, make_rng("fit", spec.task, spec.method, spec.seed), log)
+    learned = run.method.fit(demos, run.task, run.config, make_rng("fit", spec.task, spec.method, spec.seed), log)
     learned.report["seconds"] = round(time.perf_counter() - started, 2)
-    learned.save(directory)
-    write_json(directory / "fit.json", learned.report)
+    learned.save(run.directory)
+    write_json(run.directory / "fit.json", learned.report)
     return learned, False
 
 
@@ -211,11 +170,11 @@ def _cached_extrapolation(directory: Path) -> dict | None:
     return cached
 
 
-def extrapolation_stage(spec: RunSpec, learned: Learned, demo_set: DemoSet, directory: Path) -> dict | None:
+def extrapolation_stage(run: RunContext, learned: Learned, demo_set: DemoSet) -> dict | None:
     """Learned vs true return on the demos and the unseen trajectories (reward methods only)."""
     if not isinstance(learned, LearnedReward):
         return None
-    cached = _cached_extrapolation(directory)
+    cached = _cached_extrapolation(run.directory)
     if cached is not None:
         return cached
     roles = [("bad", demo_set.bad), ("good", demo_set.good)] + [("unseen", i) for i in demo_set.unseen]
@@ -245,17 +204,17 @@ def extrapolation_stage(spec: RunSpec, learned: Learned, demo_set: DemoSet, dire
         }
         for (role, _), t, n, tr, pr, tn, pn in zip(roles, trajectories, lengths, true, predicted, true_norm, predicted_norm, strict=False)
     ]
-    probe_metrics, probe_points = probe_results(get_task(spec.task), learned.model.per_step_rewards, demo_set,
-                                                spec.seed, true, predicted)
+    probe_metrics, probe_points = probe_results(run.task, learned.model.per_step_rewards, demo_set,
+                                                run.spec.seed, true, predicted)
     metrics, points = {**metrics, **probe_metrics}, points + probe_points
     result = {"metrics": {k: float(v) for k, v in metrics.items()}, "common_length": common, "points": points}
-    write_json(directory / "extrapolation.json", result)
+    write_json(run.directory / "extrapolation.json", result)
     return result
 
 
-def policy_stage(spec: RunSpec, config: ExperimentConfig, learned: Learned, directory: Path, log: Log) -> list[dict]:
+def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
     """True-return evaluation of PPO on the learned reward (``n_models`` models), or of the BC policy."""
-    task = get_task(spec.task)
+    spec, config, task, directory = run.spec, run.config, run.task, run.directory
     n_models = 1 if isinstance(learned, LearnedPolicy) else config.policy.n_models
     deterministic = task.domain == "mujoco"
     results = []
@@ -334,19 +293,33 @@ def point_rows(spec: RunSpec, key: str, extrapolation: dict | None) -> pd.DataFr
     return pd.DataFrame([{**base, **p} for p in extrapolation["points"]], columns=list(POINT_COLUMNS))
 
 
-def resolve_run(spec: RunSpec, cache_dir: Path) -> tuple[RunSpec, ExperimentConfig, DemoSet | None, str]:
-    """The resolved spec (demonstrator filled in), its config, its imported demo set (or None) and its run key."""
+@dataclass(frozen=True)
+class RunContext:
+    """One run resolved once and handed to every stage: the spec (demonstrator filled in), its config, task,
+    method, run key and cache directory, and its imported demo set (None: the preset's demonstrators)."""
+
+    spec: RunSpec
+    config: ExperimentConfig
+    task: Task
+    method: Method
+    key: str
+    directory: Path
+    imported: DemoSet | None
+
+
+def resolve_run(spec: RunSpec, cache_dir: Path) -> RunContext:
     config = spec.config()
     spec = spec.resolved(config)
     imported = None if spec.demos is None else load_imported_demos(cache_dir, spec.task, spec.demos)
     key = run_key(spec, config, None if imported is None else imported.metadata["sha256"])
-    return spec, config, imported, key
+    return RunContext(spec, config, get_task(spec.task), get_method(spec.method), key,
+                      run_directory(cache_dir, spec, key), imported)
 
 
 def preflight(spec: RunSpec, results_dir: Path, cache_dir: Path) -> None:
     """Refuse, before any compute, a run whose rows could not be stored (see :func:`check_storable`)."""
-    spec, config, _, key = resolve_run(spec, cache_dir)
-    check_storable(spec, config, key, results_dir)
+    run = resolve_run(spec, cache_dir)
+    check_storable(run.spec, run.config, run.key, results_dir)
 
 
 def check_storable(spec: RunSpec, config: ExperimentConfig, key: str, results_dir: Path) -> None:
@@ -381,10 +354,10 @@ def execute(
 ) -> RunResult:
     """Run (or resume, or skip) one run's stages and upsert its rows into the tidy tables."""
     check_stage(stage)
-    spec, config, imported, key = resolve_run(spec, cache_dir)
+    run = resolve_run(spec, cache_dir)
+    spec, config, imported, key, directory = run.spec, run.config, run.imported, run.key, run.directory
     check_storable(spec, config, key, results_dir)
     sha256 = None if imported is None else imported.metadata["sha256"]
-    directory = run_directory(cache_dir, spec, key)
     directory.mkdir(parents=True, exist_ok=True)
     log = make_log(directory / "log.txt", quiet=quiet)
     version = code_version()
@@ -398,19 +371,19 @@ def execute(
     demo_set = imported if imported is not None else load_or_create_demos(config, cache_dir, log, spec.demonstrator)[0]
     if stage in ("policy", "all"):
         check_horizon(demo_set, config.policy.max_episode_steps)
-    learned, fit_cached = fit_or_load(spec, config, demo_set, directory, log)
+    learned, fit_cached = fit_or_load(run, demo_set, log)
     cached = ["fit"] if fit_cached else []
     extrapolation = None
     if stage in ("extrapolation", "all"):
         cached += ["extrapolation"] if _cached_extrapolation(directory) is not None else []
-        extrapolation = extrapolation_stage(spec, learned, demo_set, directory)
+        extrapolation = extrapolation_stage(run, learned, demo_set)
         if extrapolation is not None:
             m = extrapolation["metrics"]
             log(f"{spec.label()}: unseen spearman {m['spearman']:.3f}, kendall {m['kendall']:.3f}, "
                 f"length-controlled {m['partial_spearman_length']:.3f}")
     policies: list[dict] = []
     if stage in ("policy", "all"):
-        policies = policy_stage(spec, config, learned, directory, log)
+        policies = policy_stage(run, learned, log)
 
     rows = tidy_rows(spec, key, version, demo_set, extrapolation, policies, config.policy.max_episode_steps)
     points = point_rows(spec, key, extrapolation)

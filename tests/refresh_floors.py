@@ -42,7 +42,7 @@ import regression_guard as guard  # noqa: E402
 
 from genil.config import preset  # noqa: E402
 from genil.demos import DEMOS_CODE_VERSION, demos_key  # noqa: E402
-from genil.runner import code_version  # noqa: E402
+from genil.provenance import code_version  # noqa: E402
 from genil.store import atomic_write, file_sha256, write_json  # noqa: E402
 from genil.tasks import get_task  # noqa: E402
 
