@@ -17,6 +17,9 @@ from genil.arguments import (
     Parser,
     add_cache_dir,
     add_methods,
+    add_preset,
+    add_quiet,
+    add_results_dir,
     add_run_options,
     add_stage,
     add_tasks,
@@ -31,6 +34,13 @@ def _common(parser: argparse.ArgumentParser) -> None:
     add_run_options(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field, e.g. --set genetic.crossover_step=5 (repeatable)")
+
+
+def _view(parser: argparse.ArgumentParser) -> None:
+    """A view of the tidy tables: which preset, where the tables are; nothing runs, so no cache or torch."""
+    add_preset(parser)
+    add_results_dir(parser)
+    add_quiet(parser)
 
 
 def _unit(parser: argparse.ArgumentParser) -> None:
@@ -238,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     board = sub.add_parser("leaderboard", help="regenerate results/LEADERBOARD.md from the tidy tables")
     board.add_argument("--bootstrap-seed", type=int, default=0)
     _unit(board)
-    _common(board)
+    _view(board)
     board.set_defaults(func=cmd_leaderboard)
 
     compare = sub.add_parser("compare", help="statistical comparison of two methods")
@@ -248,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--metric", default="normalized_score")
     compare.add_argument("--bootstrap-seed", type=int, default=0)
     _unit(compare)
-    _common(compare)
+    _view(compare)
     compare.set_defaults(func=cmd_compare)
 
     database = sub.add_parser("db", help="a local PostgreSQL server (pgserver) to try many workers on one machine")

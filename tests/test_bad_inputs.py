@@ -157,7 +157,8 @@ def _inverting_horizon(store: Path) -> None:
 
 
 def _genil(argv: list[str], cache: str, results: str) -> int:
-    return main([*argv, "--cache-dir", cache, "--results-dir", results, "--quiet"])
+    views = ("leaderboard", "compare")  # they read the tables only: no cache
+    return main([*argv, *(() if argv[0] in views else ("--cache-dir", cache)), "--results-dir", results, "--quiet"])
 
 
 def _sweep(argv: list[str], cache: str, results: str) -> int:
