@@ -18,10 +18,10 @@ import numpy as np
 from genil.cloning import train_bc
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations
-from genil.demos import record_episodes
 from genil.methods import LearnedReward, learn_reward
 from genil.progress import Log
 from genil.ranking import RankedSet
+from genil.rollouts import record_episodes
 from genil.seeding import child_seed
 from genil.tasks import Task
 

@@ -22,7 +22,7 @@ import pytest
 import torch
 
 from genil.config import preset
-from genil.demos import make_ppo
+from genil.rollouts import make_ppo
 from genil.tasks import get_task
 
 TASK = "halfcheetah"

@@ -1,10 +1,11 @@
 """Behaviour cloning: a supervised policy on one demonstration's (state, action) pairs.
 
-MuJoCo: an MLP regressing the continuous action (MSE), outputs clipped to the
-action bounds. Atari: the Nature-DQN CNN classifying the discrete action
-(cross-entropy) on masked-free frame stacks, as in D-REX. Used by the BC
-baseline and by D-REX's first step. Needs actions, so only methods that are
-allowed to see them (BC, D-REX) call it.
+MuJoCo: an MLP (SB3's ``create_mlp``: ReLU hidden layers, linear output)
+regressing the continuous action (MSE), outputs clipped to the action bounds.
+Atari: the Nature-DQN CNN (SB3's ``NatureCNN`` torso, then a linear head)
+classifying the discrete action (cross-entropy) on masked-free frame stacks,
+as in D-REX. Used by the BC baseline and by D-REX's first step. Needs
+actions, so only methods that are allowed to see them (BC, D-REX) call it.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import NatureCNN, create_mlp
 from torch import nn
 
 from genil.config import BCConfig
@@ -21,29 +24,14 @@ from genil.seeding import child_seed
 from genil.tasks import Task
 
 
-def _mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
-    modules: list[nn.Module] = []
-    width = in_dim
-    for _ in range(layers):
-        modules += [nn.Linear(width, hidden), nn.ReLU()]
-        width = hidden
-    modules.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*modules)
-
-
 class NatureCnn(nn.Module):
-    """Nature-DQN torso on (B, 84, 84, 4) uint8 frame stacks, then a linear head."""
+    """SB3's Nature-DQN torso (``NatureCNN``, 512 features) on (B, H, W, C) uint8 frame stacks, then a linear head."""
 
-    def __init__(self, n_outputs: int):
+    def __init__(self, frame_shape: tuple[int, ...], n_outputs: int):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(4, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
-            nn.Flatten(),
-            nn.Linear(64 * 7 * 7, 512), nn.ReLU(),
-            nn.Linear(512, n_outputs),
-        )
+        height, width, channels = frame_shape
+        torso = NatureCNN(spaces.Box(0, 255, (channels, height, width), np.uint8), features_dim=512)
+        self.net = nn.Sequential(torso, nn.Linear(torso.features_dim, n_outputs))
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.net(frames.permute(0, 3, 1, 2).float() / 255.0)
@@ -94,9 +82,10 @@ def train_bc(demo: Trajectory, task: Task, config: BCConfig, rng: np.random.Gene
     with torch.random.fork_rng():
         torch.manual_seed(child_seed(rng))
         if task.domain == "atari":
-            network: nn.Module = NatureCnn(n_actions)
+            network: nn.Module = NatureCnn(demo.observations.shape[1:], n_actions)
         else:
-            network = _mlp(int(np.prod(demo.observations.shape[1:])), n_actions, config.hidden_size, config.n_hidden_layers)
+            in_dim = int(np.prod(demo.observations.shape[1:]))
+            network = nn.Sequential(*create_mlp(in_dim, n_actions, [config.hidden_size] * config.n_hidden_layers))
     observations = torch.as_tensor(demo.observations if discrete else demo.observations.astype(np.float32))
     targets = torch.as_tensor(demo.actions.astype(np.int64) if discrete else demo.actions.astype(np.float32))
     loss_fn: nn.Module = nn.CrossEntropyLoss() if discrete else nn.MSELoss()

@@ -1,7 +1,8 @@
 """Demonstrators: PPO on the true reward, checkpointed, and the trajectories recorded from them.
 
 A demonstrator is identified by (task, demo config, demonstrator seed).
-``load_or_create_demos`` trains it once with SB3 PPO, saving every
+``load_or_create_demos`` trains it once with SB3 PPO (built, and its
+checkpoints rolled out, by :mod:`genil.rollouts`), saving every
 checkpoint (counted in PPO updates; with ``demos.normalize`` also the
 ``VecNormalize`` statistics of that moment), then rolls the checkpoints the
 config names out with the *stochastic* policy (a deterministic rollout of an
@@ -21,22 +22,19 @@ checkpoint with the same result as an uninterrupted one (see
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import numpy as np
-
-from genil.config import DemoConfig, ExperimentConfig, PPOConfig, to_dict
+from genil.config import DemoConfig, ExperimentConfig, to_dict
 from genil.data import DemoSet, Trajectory
 from genil.demonstrators import room_ratio
 from genil.errors import DataError
 from genil.progress import Log, Progress
+from genil.rollouts import make_ppo, record_episodes
 from genil.seeding import derive_seed
 from genil.store import atomic_write, content_hash, locked, write_json
 from genil.tasks import Task, get_task
 
 DEMOS_CODE_VERSION = 2
-Act = Callable[[np.ndarray], np.ndarray]
 
 
 NOT_IN_KEY = ("n_demonstrators", "min_room_above_good", "misordered")
@@ -51,57 +49,6 @@ def demos_key(task: Task, config: DemoConfig, demonstrator: int) -> str:
 
 def demos_dir(cache_dir: Path, task: Task, config: DemoConfig, demonstrator: int) -> Path:
     return Path(cache_dir) / "demos" / task.name / demos_key(task, config, demonstrator)
-
-
-def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
-    """An SB3 PPO on ``venv`` with the task's policy kind, on the CPU."""
-    from stable_baselines3 import PPO
-
-    return PPO(
-        "CnnPolicy" if task.domain == "atari" else "MlpPolicy",
-        venv,
-        n_steps=ppo.n_steps,
-        batch_size=ppo.batch_size,
-        n_epochs=ppo.n_epochs,
-        learning_rate=ppo.learning_rate,
-        gamma=ppo.gamma,
-        gae_lambda=ppo.gae_lambda,
-        clip_range=ppo.clip_range,
-        ent_coef=ppo.ent_coef,
-        policy_kwargs=None if task.domain == "atari" else {"log_std_init": ppo.log_std_init},
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
-
-
-def progress_callback(what: str, total_updates: int, log: Log, steps_per_update: int | None = None):
-    """An SB3 callback that logs progress after each PPO update."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class UpdateCallback(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.rollouts = 0
-            self.progress = Progress(what, total_updates, log, unit="updates", steps_per_unit=steps_per_update)
-
-        def _on_rollout_start(self) -> None:
-            # Rollout k+1 starts right after update k.
-            if self.rollouts:
-                self._after_update(self.rollouts)
-            self.rollouts += 1
-
-        def _after_update(self, updates: int) -> None:
-            self.progress.update(updates)
-
-        def _on_step(self) -> bool:
-            return True
-
-        def _on_training_end(self) -> None:
-            self._after_update(self.rollouts)
-            self.progress.update(self.rollouts, force=True)
-
-    return UpdateCallback()
 
 
 def checkpoint_path(directory: Path, update: int) -> Path:
@@ -162,66 +109,6 @@ def train_demonstrator(task: Task, config: DemoConfig, demonstrator: int, direct
     venv.close()
     log(f"demos {task.name}/demonstrator {demonstrator}: trained in {time.perf_counter() - started:.0f}s")
     return start or None
-
-
-def episode_steps(venv, act: Act, n_episodes: int) -> Iterator[tuple[np.ndarray, np.ndarray, float, bool, dict]]:
-    """Roll ``act`` in a single-env VecEnv until ``n_episodes`` episodes end.
-
-    Yields, per step, ``(obs, action, reward, done, info)`` for the one env:
-    the observation acted on (before the step), the action, the true reward,
-    whether the episode ended, and the step's info dict.
-    """
-    if venv.num_envs != 1:
-        raise ValueError(f"episodes are rolled in a VecEnv with one env, got {venv.num_envs}; use task.make_vec_env(1, seed)")
-    finished = 0
-    obs = venv.reset()
-    while finished < n_episodes:
-        action = act(obs)
-        next_obs, reward, done, info = venv.step(action)
-        ended = bool(done[0])
-        yield obs[0], np.asarray(action)[0], float(reward[0]), ended, info[0]
-        finished += ended
-        obs = next_obs
-
-
-def record_episodes(
-    venv,
-    act: Act,
-    n_episodes: int,
-    *,
-    checkpoint: int = -1,
-    seed: int = 0,
-    label: str = "",
-) -> list[Trajectory]:
-    """Roll ``act`` in a single-env VecEnv for ``n_episodes`` full episodes.
-
-    Step t records the observation the agent acted on, its action and the
-    true reward it got. MuJoCo observations are stored as float32.
-    """
-    trajectories: list[Trajectory] = []
-    observations, actions, rewards = [], [], []
-    for obs, action, reward, done, info in episode_steps(venv, act, n_episodes):
-        observations.append(obs)
-        actions.append(action)
-        rewards.append(reward)
-        if done:
-            stacked = np.stack(observations)
-            if np.issubdtype(stacked.dtype, np.floating):
-                stacked = stacked.astype(np.float32)
-            trajectories.append(
-                Trajectory(
-                    observations=stacked,
-                    actions=np.stack(actions),
-                    rewards=np.asarray(rewards, dtype=np.float64),
-                    checkpoint=checkpoint,
-                    episode=len(trajectories),
-                    seed=seed,
-                    terminated=not info.get("TimeLimit.truncated", False),
-                    label=label,
-                )
-            )
-            observations, actions, rewards = [], [], []
-    return trajectories
 
 
 def record_checkpoint(task: Task, directory: Path, checkpoint: int, n_episodes: int, seed: int,

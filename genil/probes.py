@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 
 from genil.data import DemoSet, Trajectory
-from genil.demos import Act, record_episodes
+from genil.rollouts import Act, record_episodes
 from genil.seeding import derive_seed, make_rng
 from genil.tasks import Task
 

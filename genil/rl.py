@@ -77,9 +77,9 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from genil.config import REWARD_SCALINGS, PolicyConfig
-from genil.demos import Act, episode_steps, make_ppo, progress_callback
 from genil.errors import ConfigError
 from genil.progress import Log
+from genil.rollouts import Act, episode_steps, make_ppo, progress_callback
 from genil.store import atomic_write, write_json
 from genil.tasks import Task
 
@@ -115,6 +115,7 @@ class LearnedRewardVecEnv(VecEnvWrapper):
         self.alive_bonus = alive_bonus
         self.gamma = gamma
         self.epsilon = epsilon
+        # Not SB3's RunningMeanStd: it gives the std per batch, not after each step, and its count-1e-4 prior shifts it.
         # Running count, sum and sum of squares (float64) of every env's discounted learned return so far,
         # taken about a fixed shift (the first step's mean return) so the variance does not cancel.
         self.return_count, self.return_sum, self.return_sumsq = 0, 0.0, 0.0

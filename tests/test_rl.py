@@ -7,10 +7,10 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import genil.rl as rl
 from genil.config import preset
-from genil.demos import record_episodes
 from genil.errors import ConfigError
 from genil.reward import RewardConfig, RewardModel
 from genil.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate
+from genil.rollouts import record_episodes
 from genil.tasks import get_task
 
 
