@@ -22,11 +22,11 @@ from genil.checks import bounded, check_fields
 from genil.cloning import BCConfig, train_bc
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations
-from genil.demos import record_episodes
 from genil.errors import require
 from genil.methods import LearnedReward, learn_reward
 from genil.progress import Log
 from genil.ranking import RankedSet
+from genil.rollouts import record_episodes
 from genil.seeding import child_seed
 from genil.tasks import Task
 

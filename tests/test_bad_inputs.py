@@ -244,7 +244,7 @@ BAD_INPUTS = [
              cli=[*RUN, "--set", "demos.ppo.clip_range=nan"]),
     BadInput("policy.control_cost_weight=inf", r"policy\.control_cost_weight must be a finite number >= 0, got inf",
              cli=[*RUN, "--set", "policy.control_cost_weight=inf"]),
-    BadInput("bc.learning_rate=inf", r"bc\.learning_rate must be a finite number, got inf",
+    BadInput("bc.learning_rate=inf", r"bc\.learning_rate must be a finite number > 0, got inf",
              cli=[*RUN, "--set", "bc.learning_rate=inf"]),
     BadInput("demo header without unseen", r"header has no 'unseen'; regenerate it",
              api=_demo_file(lambda h, a: h.pop("unseen"))),
