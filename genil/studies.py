@@ -1,13 +1,24 @@
 """Optuna storage shared by many workers, and the worker-fault machinery of the grid and the sweep.
 
 Storage: embedded SQLite by default, any RDB URL (PostgreSQL, MySQL) or a
-journal file. A running trial writes a heartbeat (a counter in its
-``heartbeat`` user attribute, every ``interval`` seconds, on every kind of
-storage); any live worker fails a RUNNING trial whose counter has not moved
-for :data:`STALE_AFTER_BEATS` heartbeats, judged on its own clock. A worker
-that loses its database connection stops with a :class:`GenilError` saying
-how to resume; a database restarted while no call is in flight is
-reconnected to transparently (``pool_pre_ping``).
+journal file. A running trial must show that its worker is alive; a RUNNING
+trial that stops doing so for :data:`STALE_AFTER_BEATS` heartbeats is failed
+by any live worker, so that its work is done again.
+
+- On an RDB opened with ``resolve_storage(url, heartbeat=...)`` Optuna does
+  it: ``RDBStorage(heartbeat_interval, grace_period,
+  heartbeat_stale_trial_callback)``; :meth:`optuna.study.Study.optimize`
+  records the beats and fails stale trials (``optuna.storages.fail_stale_trials``),
+  judged on the database's clock. The sweep runs its trials this way.
+- Elsewhere (a journal file: Optuna 5.1's ``JournalStorage`` has no
+  heartbeat; the grid's ask-and-tell loop, which Optuna's heartbeat does not
+  serve) a worker beats itself: :class:`Heartbeat` bumps a counter in the
+  trial's ``heartbeat`` user attribute, and :class:`StaleWatch` fails a trial
+  whose counter has not moved, judged on the watching worker's own clock.
+
+A worker that loses its database connection stops with a
+:class:`GenilError` saying how to resume; a database restarted while no call
+is in flight is reconnected to transparently (``pool_pre_ping``).
 """
 
 from __future__ import annotations
@@ -18,7 +29,8 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +49,26 @@ def check_heartbeat(seconds: float) -> None:
                           "the default is 30")
 
 
+def optuna_beats(storage: str) -> bool:
+    """Whether Optuna records the heartbeats on this storage URL: on an RDB yes, on a ``journal:`` file no."""
+    return not storage.startswith("journal:")
+
+
+def rdb_heartbeat(seconds: float) -> int:
+    """The heartbeat interval of an RDB storage: Optuna takes whole seconds, so ``seconds`` is rounded up."""
+    return max(1, math.ceil(seconds))
+
+
+@contextlib.contextmanager
+def optuna_experimental() -> Iterator[None]:
+    """Use Optuna's heartbeat and stale-trial retry without its ExperimentalWarning (they are marked so since 2.8)."""
+    import optuna
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        yield
+
+
 def _postgres_driver(storage: str) -> str:
     """``postgresql://`` names SQLAlchemy's default driver (psycopg 3); use psycopg2 when only it is installed."""
     if not storage.startswith("postgresql://"):
@@ -48,7 +80,10 @@ def _postgres_driver(storage: str) -> str:
     return storage
 
 
-def _open(storage: str):
+StaleCallback = Callable[[Any, Any], None]  # (study, the FrozenTrial just failed as stale)
+
+
+def _open(storage: str, heartbeat: float | None, on_stale: StaleCallback | None):
     import optuna
 
     if storage.startswith("journal:"):
@@ -58,12 +93,23 @@ def _open(storage: str):
         path.parent.mkdir(parents=True, exist_ok=True)
         return optuna.storages.JournalStorage(JournalFileBackend(str(path)))
     # A server restarted between two calls leaves dead pooled connections: test each before use.
-    kwargs = {} if storage.startswith("sqlite") else {"engine_kwargs": {"pool_pre_ping": True}}
-    return optuna.storages.RDBStorage(_postgres_driver(storage), **kwargs)
+    kwargs: dict[str, Any] = {} if storage.startswith("sqlite") else {"engine_kwargs": {"pool_pre_ping": True}}
+    if heartbeat is not None:
+        interval = rdb_heartbeat(heartbeat)
+        kwargs.update(heartbeat_interval=interval, grace_period=STALE_AFTER_BEATS * interval,
+                      heartbeat_stale_trial_callback=on_stale)
+    with optuna_experimental():
+        return optuna.storages.RDBStorage(_postgres_driver(storage), **kwargs)
 
 
-def resolve_storage(storage: str, attempts: int = 4):
+def resolve_storage(storage: str, attempts: int = 4, *, heartbeat: float | None = None,
+                    on_stale: StaleCallback | None = None):
     """``sqlite:///path``, ``postgresql://...``, ``mysql://...`` or ``journal:path`` -> Optuna storage.
+
+    ``heartbeat`` (seconds) turns on Optuna's heartbeat on an RDB (beats every
+    :func:`rdb_heartbeat` seconds, stale after :data:`STALE_AFTER_BEATS` of
+    them; ``on_stale`` is called for each trial Optuna fails so); a journal
+    ignores both (see the module docstring).
 
     Safe for several workers starting at once: Optuna creates an RDB's tables
     on first use and two processes doing that together collide ("table ...
@@ -76,8 +122,8 @@ def resolve_storage(storage: str, attempts: int = 4):
                 path = Path(storage.removeprefix("sqlite:///"))
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with locked(path):
-                    return _open(storage)
-            return _open(storage)
+                    return _open(storage, heartbeat, on_stale)
+            return _open(storage, heartbeat, on_stale)
         except Exception as error:  # noqa: BLE001 - SQLAlchemy and the OS raise many types for a bad URL
             if any(s in str(error) for s in ("already exists", "duplicate key")) and attempt < attempts - 1:
                 time.sleep(0.5 + attempt)
@@ -105,14 +151,19 @@ def redact(url: str) -> str:
     return f"{scheme}://{user}:***@{tail}" if ":" in credentials else url
 
 
-def _lost_connection(error: BaseException) -> BaseException | None:
-    """The SQLAlchemy connection error behind ``error`` (Optuna wraps it in StorageInternalError), if any."""
+def _lost_connection(error: BaseException | None) -> BaseException | None:
+    """The SQLAlchemy connection error behind ``error``, if any.
+
+    Optuna wraps it in StorageInternalError (``__cause__``), and ``Study.optimize``
+    may raise another error while it handles one (``__context__``); an error
+    raised ``from None`` (e.g. :func:`resolve_storage`'s) has already said what it means.
+    """
     from sqlalchemy.exc import InterfaceError, OperationalError
 
     while error is not None:
         if isinstance(error, (OperationalError, InterfaceError)):
             return error
-        error = error.__cause__
+        error = error.__cause__ if error.__cause__ is not None or error.__suppress_context__ else error.__context__
     return None
 
 
@@ -134,6 +185,11 @@ def storage_connection(storage: str) -> Iterator[None]:
         ) from None
 
 
+def mark_worker(trial) -> None:
+    """Record which process runs ``trial`` (user attribute ``worker``: ``host:pid``)."""
+    trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+
+
 class Heartbeat:
     """Bumps the trial's ``heartbeat`` counter every ``interval`` seconds while the trial runs."""
 
@@ -143,7 +199,7 @@ class Heartbeat:
         self.thread = threading.Thread(target=self._beat, name=f"heartbeat-{trial.number}", daemon=True)
 
     def __enter__(self) -> Heartbeat:
-        self.trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+        mark_worker(self.trial)
         self.trial.set_user_attr(HEARTBEAT_ATTR, 0)
         self.thread.start()
         return self
@@ -172,11 +228,12 @@ class StaleWatch:
     """Fails RUNNING trials whose heartbeat has not moved for ``grace`` seconds of this worker's clock.
 
     Judged on this worker's own monotonic clock, so clocks of different
-    machines never need to agree.
+    machines never need to agree. ``on_failed(study, trial)`` is called for
+    each trial this worker failed (not for one another worker failed first).
     """
 
-    def __init__(self, grace: float, log: Log, what: str):
-        self.grace, self.log, self.what = grace, log, what
+    def __init__(self, grace: float, log: Log, what: str, on_failed: StaleCallback | None = None):
+        self.grace, self.log, self.what, self.on_failed = grace, log, what, on_failed
         self.seen: dict[int, tuple[Any, float]] = {}
 
     def check(self, study) -> int:
@@ -193,17 +250,19 @@ class StaleWatch:
             previous = self.seen.get(trial.number)
             if previous is None or previous[0] != beat:
                 self.seen[trial.number] = (beat, now)
-            elif now - previous[1] > self.grace:
-                try:
-                    study._storage.set_trial_user_attr(trial._trial_id, "fail_reason",
-                                                       f"stale: no heartbeat for {self.grace:g} s (worker died?)")
-                    study.tell(trial.number, state=TrialState.FAIL, skip_if_finished=True)
-                    failed += 1
-                    self.log(f"{self.what}: trial {trial.number} of worker {beat[1]} has had no heartbeat "
-                             f"for {self.grace:g} s; marked FAIL so that its slot is run again")
-                except (optuna.exceptions.UpdateFinishedTrialError, RuntimeError):
-                    pass
-                self.seen.pop(trial.number, None)
+                continue
+            if now - previous[1] <= self.grace:
+                continue
+            self.seen.pop(trial.number, None)
+            try:
+                frozen = study.tell(trial.number, state=TrialState.FAIL)
+            except (ValueError, optuna.exceptions.UpdateFinishedTrialError):
+                continue  # another worker finished it meanwhile
+            failed += 1
+            self.log(f"{self.what}: trial {trial.number} of worker {beat[1]} has had no heartbeat "
+                     f"for {self.grace:g} s (worker died?); marked FAIL so that its slot is run again")
+            if self.on_failed is not None:
+                self.on_failed(study, frozen)
         for number in list(self.seen):
             if number not in alive:
                 del self.seen[number]

@@ -102,7 +102,8 @@ def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(p
     survivors = [w for w in workers if w.returncode != -signal.SIGKILL]
     assert len(survivors) == 2
     assert _study(url).trials[killed].state == TrialState.RUNNING, "the trial ended before the kill landed"
-    _wait_all([*survivors, _spawn(command, tmp_path / "restarted.log")])
+    survivors.append(_spawn(command, tmp_path / "restarted.log"))
+    _wait_all(survivors)
 
     study = _study(url)
     finished = _finished(study)
@@ -112,12 +113,15 @@ def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(p
         assert (study.trials[number].state, study.trials[number].value, study.trials[number].params) == (
             TrialState.COMPLETE, value, params)
     failed = [t for t in study.get_trials(states=(TrialState.FAIL,)) if not t.user_attrs.get("surplus")]
-    assert [t.number for t in failed] == [killed] and "stale" in failed[0].user_attrs["fail_reason"]
+    assert [t.number for t in failed] == [killed]
+    assert [t.params for t in finished].count(failed[0].params) == 1, "the killed trial's parameters are run again"
     assert len({tuple(sorted(t.params.items())) for t in finished}) == 6, "two trials drew the same parameters"
     assert len({t.user_attrs["worker"] for t in finished}) >= 2, "the trials were not shared between workers"
     _sweep_rows_once(results, [t for t in finished if t.intermediate_values])
     table = pd.read_parquet(results / "smoke" / "sweep_trials.parquet")
     assert table["state"].isin(["COMPLETE", "PRUNED"]).sum() == 6
+    assert table.set_index("trial")["note"][killed].startswith("stale:")
+    assert any("marked FAIL, its parameters are run again" in w.log.read_text() for w in survivors)
 
     # A worker with another setup is refused, naming the difference, and adds nothing to the study.
     seeds = command.index("--seeds")
@@ -127,11 +131,19 @@ def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(p
     assert len(_study(url).trials) == len(study.trials)
 
 
+# Optuna's heartbeat thread does not retry: a beat that finds the database down ends the thread (the trial then
+# goes stale and its parameters are run again), and pytest reports that thread's exception.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_database_restart_between_trials_reconnects_and_a_lost_database_is_a_clear_error(postgres):
     """Restarted while no call is in flight: the worker reconnects (pool_pre_ping) and goes on.
-    Down when the worker calls it: the worker stops with one clear error; restarted, it finishes the study."""
+    Down when the worker calls it: the worker stops with one clear error; restarted, it finishes the study.
+    The workers beat through Optuna's RDB heartbeat, as ``python -m ablations.sweep`` does on an RDB."""
     url = postgres.database("sweep_restart")
     log = make_log(quiet=True)
+
+    def open_study(name, ctx, heartbeat):
+        storage = resolve_storage(url, heartbeat=heartbeat, on_stale=sweep.stale_retry())
+        return sweep.open_sweep_study(storage, name, ctx, "none")
     calls = []
 
     def restarting(spec):
@@ -142,8 +154,8 @@ def test_database_restart_between_trials_reconnects_and_a_lost_database_is_a_cle
         return _fake_score(spec)
 
     ctx = _fake_context(restarting)
-    study = sweep.open_sweep_study(resolve_storage(url), "restart", ctx, "none")
-    sweep.run_worker(study, ctx, 3, log, heartbeat=5.0)
+    study = open_study("restart", ctx, 5.0)
+    sweep.run_worker(study, ctx, 3, log, heartbeat=5.0, storage_beats=True)
     assert len(_finished(study)) == 3 and len(study.trials) == 3
 
     def stopping(spec):
@@ -152,17 +164,18 @@ def test_database_restart_between_trials_reconnects_and_a_lost_database_is_a_cle
         return _fake_score(spec)
 
     ctx = _fake_context(stopping)
-    study = sweep.open_sweep_study(resolve_storage(url), "down", ctx, "none")
+    study = open_study("down", ctx, 1.0)
     with pytest.raises(GenilError, match=r"lost the connection to the Optuna storage .*Restart this worker"):
         with storage_connection(url):
-            sweep.run_worker(study, ctx, 3, log, heartbeat=0.2)
+            sweep.run_worker(study, ctx, 3, log, heartbeat=1.0, storage_beats=True)
     postgres.start()
     ctx = _fake_context(_fake_score)
-    study = sweep.open_sweep_study(resolve_storage(url), "down", ctx, "none")
+    study = open_study("down", ctx, 1.0)
     assert [t.state for t in study.trials] == [TrialState.RUNNING], "the interrupted trial is left for the stale check"
-    sweep.run_worker(study, ctx, 3, log, heartbeat=0.2, poll=0.1)
+    sweep.run_worker(study, ctx, 3, log, heartbeat=1.0, storage_beats=True, poll=0.1)
     assert len(_finished(study)) == 3
-    assert study.trials[0].state == TrialState.FAIL and "stale" in study.trials[0].user_attrs["fail_reason"]
+    assert study.trials[0].state == TrialState.FAIL
+    assert sweep.trial_rows(study, ctx).set_index("trial")["note"][0].startswith("stale:")
 
 
 GRID = ["--tasks", "halfcheetah", "--methods", "genil", "trex", "--seeds", "0", "1", "--preset", "smoke",

@@ -171,14 +171,49 @@ def test_a_broken_run_fails_loudly_and_leaves_no_running_trial():
     assert "DataError" in study.trials[0].user_attrs["fail_reason"]
 
 
-def test_stale_running_trial_is_failed_after_the_grace_period():
+def test_stale_running_trial_is_failed_after_the_grace_period_and_its_parameters_run_again():
     ctx = _fake_context(_fake_score)
     study = sweep.open_sweep_study(optuna.storages.InMemoryStorage(), "stale", ctx, "none")
-    orphan = study.ask()  # a trial whose worker died: it never beats
+    orphan = study.ask()  # a trial whose worker died after drawing its parameters: it never beats
+    params = sweep.sample_genil_params(orphan, ctx.space)
     orphan.set_user_attr(HEARTBEAT_ATTR, 0)
     sweep.run_worker(study, ctx, 2, make_log(quiet=True), heartbeat=0.05, poll=0.05)
-    assert study.trials[0].state == TrialState.FAIL and "stale" in study.trials[0].user_attrs["fail_reason"]
-    assert len(_finished(study)) == 2
+    assert study.trials[0].state == TrialState.FAIL
+    assert len(_finished(study)) == 2 and len(study.trials) == 3
+    rerun = [t for t in _finished(study) if t.params == params]
+    assert len(rerun) == 1 and rerun[0].state == TrialState.COMPLETE
+    notes = sweep.trial_rows(study, ctx).set_index("trial")["note"]
+    assert notes[0].startswith("stale:") and f"run again as trial {rerun[0].number}" in notes[0]
+    assert notes[rerun[0].number] == "re-run of stale trial 0"
+
+
+def test_trial_past_the_limit_is_surplus_and_never_run():
+    """Two workers can ask for the last slot at once; the later trial ends FAIL, marked surplus, unrun."""
+    ran = []
+    ctx = _fake_context(lambda spec: ran.append(spec) or _fake_score(spec))
+    study = sweep.open_sweep_study(optuna.storages.InMemoryStorage(), "surplus", ctx, "none")
+    report = sweep.run_worker(study, ctx, 2, make_log(quiet=True), heartbeat=5.0)
+    assert report.ran == 2 and report.surplus == 0 and len(ran) == 2 * len(ctx.seeds)
+    # A queued trial beyond the limit (e.g. a stale trial's parameters queued twice) is not run either.
+    study.enqueue_trial(study.trials[0].params)
+    objective = sweep.TrialObjective(ctx, 2, make_log(quiet=True), 5.0)
+    study.optimize(objective, n_trials=1, catch=(sweep.SurplusTrial,))
+    late = study.trials[-1]
+    assert late.state == TrialState.FAIL and late.user_attrs["surplus"] and len(ran) == 2 * len(ctx.seeds)
+    study.enqueue_trial(study.trials[1].params)
+    report = sweep.run_worker(study, ctx, 2, make_log(quiet=True), heartbeat=5.0)
+    assert (report.ran, report.surplus) == (0, 1) and len(ran) == 2 * len(ctx.seeds)
+    assert not study.get_trials(states=(TrialState.WAITING, TrialState.RUNNING)) and len(_finished(study)) == 2
+    assert sweep.trial_rows(study, ctx)["note"].str.startswith("surplus:").sum() == 2
+
+
+def test_sweep_and_studies_use_only_public_optuna_api():
+    """No private Optuna attribute (``study._storage``, ``trial._trial_id``) in the sweep, the grid or the storages."""
+    offenders = [f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
+                 for folder in ("ablations", "genil") for path in sorted((ROOT / folder).rglob("*.py"))
+                 for number, line in enumerate(path.read_text().splitlines(), 1)
+                 if "._storage" in line or "._trial_id" in line]
+    assert not offenders, "\n".join(offenders)
 
 
 # ----------------------------------------------------------------------------
@@ -283,7 +318,11 @@ def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
         assert study.trials[number].state == TrialState.COMPLETE
         assert (study.trials[number].value, study.trials[number].params) == (value, params)
     failed = [t for t in study.trials if t.state == TrialState.FAIL]
-    assert len(failed) == 1 and "stale" in failed[0].user_attrs["fail_reason"]
+    assert len(failed) == 1 and failed[0].number not in before
+    rerun = [t for t in _finished(study) if t.params == failed[0].params]  # the killed trial's parameters, run again
+    assert len(rerun) == 1
+    notes = pd.read_parquet(tmp_path / "results" / "smoke" / "sweep_trials.parquet").set_index("trial")["note"]
+    assert notes[failed[0].number].startswith("stale:") and notes[rerun[0].number] == f"re-run of stale trial {failed[0].number}"
     assert "marked FAIL" in restart.stderr
 
 
