@@ -18,7 +18,8 @@ from ablations.sweep.report import summarise_study, trial_rows, write_summary, w
 from ablations.sweep.space import DEFAULT_PARAMS, Param, known_params, parse_space, searched_fields
 from ablations.sweep.study import context_from_study, open_sweep_study
 from ablations.sweep.workers import run_worker, stale_retry
-from genil.cli import DEFAULT_RESULTS, default_cache, guarded
+from genil.arguments import TASK_NAMES, Parser, add_run_options, add_tasks, default_cache
+from genil.cli import guarded
 from genil.errors import ConfigError, GenilError
 from genil.progress import Log, make_log
 from genil.runner import RunSpec
@@ -36,16 +37,13 @@ DEFAULT_STUDY_NAME = "genil-sweep-{task}-{objective}-{preset}"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from genil.tasks import TASKS
-
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m ablations.sweep",
         description="Optuna studies over GenIL's genetic hyper-parameters. First argument: run (default) or summary.",
         epilog=f"Parameters: {known_params()}",
     )
-    parser.add_argument("--task", nargs="+", default=list(TASKS), help="tasks, one study each (default: all five)")
+    add_tasks(parser, "--task", nargs="+", default=list(TASK_NAMES), help="tasks, one study each (default: all five)")
     parser.add_argument("--objective", choices=OBJECTIVES, default="extrapolation")
-    parser.add_argument("--preset", default="smoke", help="smoke | small | paper (default: smoke)")
     parser.add_argument("--trials", type=int, default=20, help="finished (complete + pruned) trials per study, across all workers")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per trial: 0..S-1 (default: 3)")
     parser.add_argument("--heldout-seeds", type=int, default=None,
@@ -70,12 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"seconds between a running trial's heartbeats (whole seconds on an RDB storage, where "
                              f"Optuna records them); after {STALE_AFTER_BEATS} missed beats the trial is marked failed "
                              "and its parameters are run again (default: 30)")
-    parser.add_argument("--results-dir", type=Path, default=DEFAULT_RESULTS)
-    parser.add_argument("--cache-dir", type=Path, default=None,
-                        help="demonstrators, demos, run directories (default: $GENIL_CACHE_DIR or ~/.cache/genil-bench)")
-    parser.add_argument("--torch-threads", type=int, default=1)
+    add_run_options(parser)
     parser.add_argument("--verbose", action="store_true", help="also show every run's own progress lines")
-    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     return parser
 
 
@@ -93,13 +87,6 @@ def default_storage(results_dir: Path, preset: str) -> str:
 
 
 def _validate(args: argparse.Namespace) -> None:
-    from genil.config import PRESETS
-    from genil.tasks import get_task
-
-    for task in args.task:
-        get_task(task)
-    if args.preset not in PRESETS:
-        raise ConfigError(f"--preset {args.preset!r}: choose one of {', '.join(PRESETS)}")
     if args.trials < 1:
         raise ConfigError(f"--trials must be >= 1, got {args.trials}")
     if not 1 <= args.seeds <= HELDOUT_SEED_BASE:
@@ -185,13 +172,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     mode = "run"
     if argv and argv[0] in ("run", "summary"):
         mode = argv.pop(0)
-    args = build_parser().parse_args(argv)
-    if args.cache_dir is None:
-        args.cache_dir = default_cache()
-
     def run() -> int:
         import torch
 
+        args = build_parser().parse_args(argv)
+        if args.cache_dir is None:
+            args.cache_dir = default_cache()
         torch.set_num_threads(max(1, args.torch_threads))
         return sweep(args, mode)
 

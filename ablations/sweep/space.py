@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from genil.errors import ConfigError
+from genil.variants import variant_label
 
 
 @dataclass(frozen=True)
@@ -137,8 +138,9 @@ def searched_fields(space: dict[str, Param]) -> set[str]:
 
 
 def variant_name(overrides: Sequence[str]) -> str:
-    """The ``variant`` of a sweep run's rows: ``sweep:`` and its sorted overrides (``default`` if none)."""
-    return "sweep:" + ",".join(sorted(overrides)) if overrides else "default"
+    """The ``variant`` of a sweep run's rows: ``sweep:`` before the overrides' label (``default`` if none)."""
+    label = variant_label(overrides)
+    return label if label == "default" else f"sweep:{label}"
 
 
 def format_params(params: dict[str, Any]) -> str:
