@@ -232,14 +232,35 @@ class SnippetPairs:
                 + ", ".join(f"{name} {value.shape}" for name, value in fields.items())
             )
         if p and (
-            fields["length"].min() < 1 or fields["start"].min() < 0 or not np.isin(fields["label"], (0, 1)).all()
+            fields["length"].min() < 1
+            or fields["start"].min() < 0
+            or fields["trajectory"].min() < 0
+            or not np.isin(fields["label"], (0, 1)).all()
         ):
-            raise DataError("snippet pairs: lengths must be >= 1, starts >= 0 and labels 0 or 1")
+            raise DataError("snippet pairs: lengths must be >= 1, starts and trajectories >= 0 and labels 0 or 1")
         for name, value in fields.items():
             object.__setattr__(self, name, value)
 
     def __len__(self) -> int:
         return len(self.length)
+
+    def check_fits(self, ranked: RankedSet) -> None:
+        """DataError unless every snippet lies inside its trajectory of ``ranked``."""
+        n_trajectories = len(ranked.trajectories)
+        if len(self) and int(self.trajectory.max()) >= n_trajectories:
+            raise DataError(
+                f"snippet pairs index trajectory {int(self.trajectory.max())} but the ranked set has "
+                f"{n_trajectories}; sample the pairs from the ranked set they are trained on"
+            )
+        overrun = self.start + self.length[:, None] > ranked.lengths[self.trajectory]
+        if overrun.any():
+            pair, side = (int(i) for i in np.argwhere(overrun)[0])
+            raise DataError(
+                f"snippet pair {pair}: snippet {side} (steps {int(self.start[pair, side])} to "
+                f"{int(self.start[pair, side] + self.length[pair]) - 1}) runs past the end of trajectory "
+                f"{int(self.trajectory[pair, side])} ({int(ranked.lengths[self.trajectory[pair, side]])} steps); "
+                "sample the pairs from the ranked set they are trained on"
+            )
 
     def take(self, which: slice | np.ndarray) -> SnippetPairs:
         """The pairs selected by ``which`` (a slice or (B,) int array)."""

@@ -209,3 +209,21 @@ def test_split_is_disjoint_and_complete():
 def test_snippet_pairs_validate_shapes():
     with pytest.raises(DataError, match="shape"):
         SnippetPairs(trajectory=np.zeros((3, 2)), start=np.zeros((3, 2)), length=np.ones(3), label=np.zeros(2))
+    with pytest.raises(DataError, match="trajectories >= 0"):
+        SnippetPairs(trajectory=[[0, -1]], start=[[0, 0]], length=[1], label=[0])
+    with pytest.raises(DataError, match="labels 0 or 1"):
+        SnippetPairs(trajectory=[[0, 1]], start=[[0, 0]], length=[1], label=[2])
+
+
+def test_snippet_pairs_must_fit_the_ranked_set():
+    ranked = _varied_set()  # trajectory lengths 400, 350, 500, 120, 60
+    pairs = SnippetPairs(trajectory=[[0, 4], [2, 3]], start=[[340, 0], [0, 100]], length=[60, 20], label=[0, 1])
+    pairs.check_fits(ranked)  # both snippets of both pairs end exactly at or before a trajectory's end
+    with pytest.raises(DataError, match="snippet pair 1: snippet 1 .*steps 100 to 120.* trajectory 3 .120 steps"):
+        SnippetPairs(pairs.trajectory, pairs.start, pairs.length + [0, 1], pairs.label).check_fits(ranked)
+    with pytest.raises(DataError, match="index trajectory 4 but the ranked set has 4"):
+        pairs.check_fits(RankedSet(ranked.pool, ranked.trajectories[:4]))
+    sampled = sample_snippet_pairs(
+        ranked, SnippetConfig(n_pairs=200, min_length=50, max_length=60), np.random.default_rng(0)
+    )
+    sampled.check_fits(ranked)

@@ -1,4 +1,4 @@
-"""Reward nets, the batched T-REX loss and its trainer (genil/reward.py)."""
+"""Reward nets, the batched T-REX loss and its trainer (genil/reward/)."""
 
 from __future__ import annotations
 
@@ -296,10 +296,11 @@ def test_training_learns_a_linear_reward(clusters):
     )
     assert report.n_heldout_pairs == 60 and report.n_train_pairs == 540
     assert len(report.records) == 3 and len(messages) == 3
-    assert report.heldout_acc[-1] > 0.9
-    assert report.train_acc[-1] > 0.9
-    assert report.loss[-1] < report.loss[0]
-    assert all(s > 0 for s in report.epoch_seconds)
+    first, last = report.records[0], report.records[-1]
+    assert last.heldout_acc > 0.9
+    assert last.train_acc > 0.9
+    assert last.loss < first.loss
+    assert all(r.seconds > 0 for r in report.records)
     assert all(r.states_forwarded < r.snippet_states for r in report.records)
     fresh = np.random.default_rng(9).normal(size=(2000, DIM)).astype(np.float32) * 2
     learned = model.per_step_rewards(fresh)
@@ -362,6 +363,9 @@ def test_training_rejects_mismatched_shapes(clusters):
     empty = SnippetPairs(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
     with pytest.raises(DataError, match="no snippet pairs"):
         train_reward(ranked, empty, "mlp", (DIM,), None, small_mlp_config(), np.random.default_rng(0))
+    fewer = RankedSet(ranked.pool, ranked.trajectories[:3])
+    with pytest.raises(DataError, match="the ranked set has 3"):
+        train_reward(fewer, pairs, "mlp", (DIM,), None, small_mlp_config(), np.random.default_rng(0))
 
 
 def test_heldout_fraction_zero_trains_on_everything(clusters):
@@ -370,7 +374,7 @@ def test_heldout_fraction_zero_trains_on_everything(clusters):
         ranked, pairs, "mlp", (DIM,), None, small_mlp_config(epochs=1, heldout_fraction=0.0), np.random.default_rng(0)
     )
     assert report.n_train_pairs == len(pairs) and report.n_heldout_pairs == 0
-    assert np.isnan(report.heldout_acc[0])
+    assert np.isnan(report.records[0].heldout_acc)
 
 
 def test_pair_accuracy_of_a_perfect_reward(clusters):
