@@ -93,9 +93,11 @@ def _describe(hint: Any, metadata: typing.Mapping[str, Any], optional: bool) -> 
     if choices is not None:
         kind = f"one of {', '.join(map(str, choices))}"
     limits = metadata.get("bounds", {})
-    if {"ge", "le"} <= set(limits) or {"gt", "le"} <= set(limits):
-        low = "[" if "ge" in limits else "("
-        kind += f" in {low}{_number(limits.get('ge', limits.get('gt')))}, {_number(limits['le'])}]"
+    low = next((b for b in ("ge", "gt") if b in limits), None)
+    high = next((b for b in ("le", "lt") if b in limits), None)
+    if low and high:
+        kind += (f" in {'[' if low == 'ge' else '('}{_number(limits[low])}, "
+                 f"{_number(limits[high])}{']' if high == 'le' else ')'}")
     else:
         kind += "".join(f" {_SYMBOLS[b]} {_number(limits[b])}" for b in _BOUNDS if b in limits)
     why = metadata.get("why")

@@ -23,6 +23,7 @@ from functools import cached_property
 
 import numpy as np
 
+from genil.checks import bounded, check_fields
 from genil.errors import ConfigError, DataError, require
 
 
@@ -177,32 +178,17 @@ MIN_PAIRS = 10
 class SnippetConfig:
     """How many snippet pairs to sample and how long (in steps) a snippet is."""
 
-    n_pairs: int = 5000
-    min_length: int = 100
-    max_length: int = 300
+    n_pairs: int = bounded(5000, ge=MIN_PAIRS, why="(so that pairs are left for training and for the held-out accuracy)")
+    min_length: int = bounded(100, ge=1)
+    max_length: int = bounded(300, ge=1)
     progress_constraint: bool = False
 
     def __post_init__(self) -> None:
+        check_fields(self, "snippets")
         require(
-            _is_int(self.n_pairs) and self.n_pairs >= MIN_PAIRS,
-            "snippets.n_pairs",
-            f"must be an integer >= {MIN_PAIRS} (so that pairs are left for training and for the held-out accuracy), "
-            f"got {self.n_pairs!r}",
-        )
-        require(
-            _is_int(self.min_length) and self.min_length >= 1,
-            "snippets.min_length",
-            f"must be an integer >= 1, got {self.min_length!r}",
-        )
-        require(
-            _is_int(self.max_length) and self.max_length >= self.min_length,
+            self.max_length >= self.min_length,
             "snippets.max_length",
             f"must be an integer >= snippets.min_length ({self.min_length}), got {self.max_length!r}",
-        )
-        require(
-            isinstance(self.progress_constraint, bool),
-            "snippets.progress_constraint",
-            f"must be true or false, got {self.progress_constraint!r}",
         )
 
 
@@ -359,7 +345,3 @@ def sample_snippet_pairs(ranked: RankedSet, config: SnippetConfig, rng: np.rando
         )
     trajectory, start, length, label = (np.concatenate(parts)[: config.n_pairs] for parts in zip(*kept, strict=True))
     return SnippetPairs(trajectory=trajectory, start=start, length=length, label=label)
-
-
-def _is_int(value: object) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)

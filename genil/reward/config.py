@@ -7,14 +7,13 @@ steps. The default is float32 (the same numbers on every CPU).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
-import numpy as np
 import torch
 
+from genil.checks import bounded, check_fields
 from genil.errors import require
 
 RewardKind = Literal["mlp", "cnn"]
@@ -26,14 +25,6 @@ PRECISIONS: tuple[str, ...] = ("auto", "float32", "bfloat16")
 #: CNN: a state costs ~0.4 MB in a forward+backward (float input 113 KB, saved
 #: activations, transient copies), so 1024 states stay well under 1 GB.
 DEFAULT_MAX_STATES: dict[str, int] = {"mlp": 1 << 16, "cnn": 1024}
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
-
-
-def _is_real(value: Any) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 @dataclass(frozen=True)
@@ -75,48 +66,19 @@ class RewardConfig:
     ``"auto"`` does not promise (it depends on the machine).
     """
 
-    hidden_size: int = 256
-    n_hidden_layers: int = 3
-    learning_rate: float = 2e-3
-    weight_decay: float = 0.0
-    epochs: int = 3
-    batch_pairs: int = 256
-    ensemble_size: int = 1
-    heldout_fraction: float = 0.1
-    max_states_per_batch: int | None = None
-    precision: str = "float32"
+    hidden_size: int = bounded(256, ge=1)
+    n_hidden_layers: int = bounded(3, ge=1)
+    learning_rate: float = bounded(2e-3, gt=0)
+    weight_decay: float = bounded(0.0, ge=0)
+    epochs: int = bounded(3, ge=1)
+    batch_pairs: int = bounded(256, ge=1)
+    ensemble_size: int = bounded(1, ge=1)
+    heldout_fraction: float = bounded(0.1, ge=0, lt=1)
+    max_states_per_batch: int | None = bounded(None, ge=1, why="(None: the per-net default)")
+    precision: str = bounded("float32", choices=PRECISIONS)
 
     def __post_init__(self) -> None:
-        for name in ("hidden_size", "n_hidden_layers", "epochs", "batch_pairs", "ensemble_size"):
-            value = getattr(self, name)
-            require(_is_int(value) and value >= 1, f"reward.{name}", f"must be an integer >= 1, got {value!r}")
-        require(
-            _is_real(self.learning_rate) and math.isfinite(self.learning_rate) and self.learning_rate > 0,
-            "reward.learning_rate",
-            f"must be a finite number > 0, got {self.learning_rate!r}",
-        )
-        require(
-            _is_real(self.weight_decay) and math.isfinite(self.weight_decay) and self.weight_decay >= 0,
-            "reward.weight_decay",
-            f"must be a finite number >= 0, got {self.weight_decay!r}",
-        )
-        require(
-            _is_real(self.heldout_fraction) and 0.0 <= self.heldout_fraction < 1.0,
-            "reward.heldout_fraction",
-            f"must be in [0, 1), got {self.heldout_fraction!r}",
-        )
-        require(
-            self.max_states_per_batch is None
-            or (_is_int(self.max_states_per_batch) and self.max_states_per_batch >= 1),
-            "reward.max_states_per_batch",
-            f"must be None (per-net default) or an integer >= 1, got {self.max_states_per_batch!r}",
-        )
-
-        require(
-            self.precision in PRECISIONS,
-            "reward.precision",
-            f"must be one of {', '.join(PRECISIONS)}, got {self.precision!r}",
-        )
+        check_fields(self, "reward")
 
     def resolved_precision(self) -> str:
         """``precision`` with ``"auto"`` resolved for this CPU."""
