@@ -9,9 +9,11 @@ import re
 import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from genil.cli import main as genil_main
+from genil.demonstrators import room_ratio
 from paper_figures.__main__ import main as figures_main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -19,6 +21,16 @@ PRESET = "small"
 
 pytestmark = pytest.mark.skipif(not (ROOT / "results" / PRESET / "runs.parquet").is_file(),
                                 reason="no committed reference results")
+
+
+COMPARISONS = [("trex", metric) for metric in ("normalized_score", "return_mean", "spearman", "spearman_above_good",
+                                              "probe_zero_vs_good", "probe_random_vs_good", "probe_alternating_vs_good")]
+COMPARISONS += [("drex", "normalized_score"), ("drex", "spearman")]
+"""The README's committed comparisons: GenIL against each of these (method, metric)."""
+
+
+def _comparison_file(b: str, metric: str) -> str:
+    return f"results/small/compare_genil_vs_{b}{'' if metric == 'normalized_score' else '_' + metric}.md"
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +41,16 @@ def regenerated(tmp_path_factory):
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(work)
         assert genil_main(["leaderboard", "--preset", PRESET, "--quiet"]) == 0
-        assert genil_main(["compare", "--a", "genil", "--b", "trex", "--preset", PRESET, "--quiet"]) == 0
-        assert genil_main(["compare", "--a", "genil", "--b", "trex", "--metric", "spearman", "--preset", PRESET,
-                           "--quiet"]) == 0
+        for b, metric in COMPARISONS:
+            assert genil_main(["compare", "--a", "genil", "--b", b, "--metric", metric, "--preset", PRESET,
+                               "--quiet"]) == 0
         assert figures_main(["table1", "--preset", PRESET, "--out", "figures"]) == 0
     return work
 
 
 @pytest.mark.parametrize("regenerated_path, committed_path", [
     ("results/LEADERBOARD.md", "results/LEADERBOARD.md"),
-    ("results/small/compare_genil_vs_trex.md", "results/small/compare_genil_vs_trex.md"),
-    ("results/small/compare_genil_vs_trex_spearman.md", "results/small/compare_genil_vs_trex_spearman.md"),
+    *[(_comparison_file(b, m), _comparison_file(b, m)) for b, m in COMPARISONS],
     ("figures/table1_small.md", "paper_figures/small/table1_small.md"),
 ])
 def test_committed_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
@@ -64,3 +75,37 @@ def test_readme_results_table_quotes_table1(regenerated):
         row = re.search(rf"^\| {task} \|(.*)$", readme, re.M).group(1).split("|")
         quoted = [tuple(cell.replace("*", "").strip().split(" ± ")) for cell in row[:4]]
         assert quoted == avg_std, f"README Results row {task} does not match Table 1"
+
+
+MUJOCO = ("halfcheetah", "hopper")
+SIX_METHODS = ("genil", "trex", "drex", "bc", "oracle", "random_reward")
+
+
+def test_the_reference_grid_has_ten_units_from_five_demonstrators_per_cell():
+    runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
+    default = runs[(runs["variant"] == "default") & runs["task"].isin(MUJOCO)]
+    assert default["demonstrator"].notna().all() and default["code_version"].notna().all()
+    for task in MUJOCO:
+        for method in SIX_METHODS:
+            units = default.loc[(default["task"] == task) & (default["method"] == method), ["demonstrator", "seed"]]
+            units = units.drop_duplicates()
+            assert len(units) == 10 and units["demonstrator"].nunique() == 5, (task, method, units)
+
+
+def test_every_demonstrator_has_room_above_its_good_demo():
+    table = pd.read_parquet(ROOT / "results" / PRESET / "demonstrators.parquet")
+    for (task, demonstrator), rows in table[table["task"].isin(MUJOCO)].groupby(["task", "demonstrator"]):
+        good = rows.loc[rows["role"] == "good", "true_return"].max()
+        best = rows.loc[rows["role"] == "unseen", "true_return"].max()
+        assert room_ratio(best, good) >= rows["min_room_above_good"].iloc[0], (task, demonstrator)
+
+
+def test_every_ppo_model_has_its_training_curve():
+    runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
+    curves = pd.read_parquet(ROOT / "results" / PRESET / "ppo_curves.parquet")
+    ppo = runs[(runs["stage"] == "policy") & (runs["metric"] == "return_mean") & (runs["method"] != "bc")]
+    models = set(zip(ppo["task"], ppo["method"], ppo["variant"], ppo["demonstrator"], ppo["seed"], ppo["trial"],
+                     strict=True))
+    curved = set(zip(curves["task"], curves["method"], curves["variant"], curves["demonstrator"], curves["seed"],
+                     curves["model"], strict=True))
+    assert models and models <= curved, sorted(models - curved)[:5]
