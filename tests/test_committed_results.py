@@ -24,7 +24,8 @@ pytestmark = pytest.mark.skipif(not (ROOT / "results" / PRESET / "runs.parquet")
 
 
 COMPARISONS = [("trex", metric) for metric in ("normalized_score", "return_mean", "spearman", "spearman_above_good",
-                                              "probe_zero_vs_good", "probe_random_vs_good", "probe_alternating_vs_good")]
+                                              "probe_zero_vs_good", "probe_random_vs_good", "probe_alternating_vs_good",
+                                              "probe_noop_vs_good")]
 COMPARISONS += [("drex", "normalized_score"), ("drex", "spearman")]
 """The README's committed comparisons: GenIL against each of these (method, metric)."""
 
