@@ -262,7 +262,10 @@ class ExperimentConfig:
         )
 
     def __getattr__(self, name: str) -> Any:
-        methods = self.__dict__.get("methods", {})
+        # Only called for names that are not fields; while unpickling, before the fields exist, say no plainly.
+        methods = self.__dict__.get("methods")
+        if methods is None or name.startswith("__"):
+            raise AttributeError(name)
         if name in methods:
             return methods[name]
         raise AttributeError(f"config has no section {name!r} (sections: {', '.join(self.sections())})")

@@ -92,3 +92,11 @@ def test_stored_config_must_be_complete_and_known():
     del data["reward"]
     with pytest.raises(ConfigError, match="missing field 'reward'"):
         ExperimentConfig.from_dict(data)
+
+
+def test_a_config_survives_pickling_for_worker_processes():
+    import pickle
+
+    config = with_overrides(preset("small", "hopper"), ["drex.rollouts_per_level=4", "genetic.crossover_step=3"])
+    again = pickle.loads(pickle.dumps(config))
+    assert again == config and again.drex.rollouts_per_level == 4 and again.genetic.crossover_step == 3
