@@ -38,17 +38,16 @@ METHOD = "genil"
 METRIC = "return_mean"
 
 
-def variant(step: int) -> str:
-    """The override of one crossover step size, and the variant label of its rows."""
-    return variant_label([f"{FIELD}={step}"])
-
-
 def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str) -> list[RunSpec]:
-    """GenIL cells of the grid: one override and variant ``genetic.crossover_step=K`` per step."""
+    """GenIL cells of the grid: per step the override ``genetic.crossover_step=K``, which is also its rows' variant
+    label (:func:`per_seed` reads K back from it)."""
     from genil.grid import expand  # here, not at the top: Figure 4 imports this module and must not import torch
 
-    return [spec for step in steps
-            for spec in expand(tasks, [METHOD], seeds, preset, [f"{FIELD}={step}"], variant(step))]
+    cells: list[RunSpec] = []
+    for step in steps:
+        overrides = [f"{FIELD}={step}"]
+        cells += expand(tasks, [METHOD], seeds, preset, overrides, variant_label(overrides))
+    return cells
 
 
 def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,

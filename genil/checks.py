@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+import operator
 import types
 import typing
 from typing import Any
@@ -30,6 +31,7 @@ from genil.errors import ConfigError
 
 _BOUNDS = ("gt", "ge", "lt", "le")
 _SYMBOLS = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+_COMPARE = {"gt": operator.gt, "ge": operator.ge, "lt": operator.lt, "le": operator.le}
 
 
 def bounded(default: Any, *, gt: float | None = None, ge: float | None = None, lt: float | None = None,
@@ -80,11 +82,9 @@ def _is_kind(value: Any, hint: Any) -> bool:
 
 
 def _in_bounds(value: Any, metadata: typing.Mapping[str, Any]) -> bool:
-    limits = metadata.get("bounds", {})
-    checks = {"gt": value > limits.get("gt", -math.inf), "ge": value >= limits.get("ge", -math.inf),
-              "lt": value < limits.get("lt", math.inf), "le": value <= limits.get("le", math.inf)} if limits else {}
     choices = metadata.get("choices")
-    return all(checks.values()) and (choices is None or value in choices)
+    within = all(_COMPARE[bound](value, limit) for bound, limit in metadata.get("bounds", {}).items())
+    return within and (choices is None or value in choices)
 
 
 def _describe(hint: Any, metadata: typing.Mapping[str, Any], optional: bool) -> str:

@@ -59,9 +59,9 @@ class Toy:
 def toy_registered(tmp_path, monkeypatch):
     (tmp_path / "toy_method.py").write_text(textwrap.dedent(TOY_MODULE))
     monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setitem(registry.REGISTRY, "toy", "toy_method:Toy")  # the one registry line
-    registry.method_class.cache_clear()
+    registry.register("toy", "toy_method:Toy")  # what the one registry line does
     yield
+    del registry.REGISTRY["toy"]
     registry.method_class.cache_clear()
 
 
