@@ -71,7 +71,11 @@ def _sweep_rows_once(results: Path, trials) -> None:
 
 
 def _kill_mid_trial(url: str, workers: list[subprocess.Popen], timeout: float = 300) -> tuple[dict, int]:
-    """SIGKILL the worker of a RUNNING trial that has finished one of its seeds; returns the completed trials then."""
+    """SIGKILL the worker of a RUNNING trial that has finished one of its seeds; returns the completed trials then.
+
+    The worker is frozen (SIGSTOP) before the trial's state is read again, so the trial cannot end between that
+    look and the kill; if it had ended already, the worker goes on (SIGCONT) and another trial is awaited.
+    """
     by_pid = {w.pid: w for w in workers}
     deadline = time.monotonic() + timeout  # generous: the machine may be shared
     while time.monotonic() < deadline and all(w.poll() is None for w in workers):
@@ -84,9 +88,12 @@ def _kill_mid_trial(url: str, workers: list[subprocess.Popen], timeout: float = 
         for trial in study.get_trials(states=(TrialState.RUNNING,)):
             pid = int(trial.user_attrs.get("worker", ":0").rsplit(":", 1)[1])
             if complete and trial.intermediate_values and pid in by_pid:
-                by_pid[pid].send_signal(signal.SIGKILL)
-                by_pid[pid].wait(timeout=30)
-                return {t.number: (t.value, t.params) for t in complete}, trial.number
+                by_pid[pid].send_signal(signal.SIGSTOP)
+                if _study(url).trials[trial.number].state == TrialState.RUNNING:
+                    by_pid[pid].send_signal(signal.SIGKILL)
+                    by_pid[pid].wait(timeout=30)
+                    return {t.number: (t.value, t.params) for t in complete}, trial.number
+                by_pid[pid].send_signal(signal.SIGCONT)
         time.sleep(0.05)
     pytest.fail("no worker was mid-trial before the study ended or the time ran out")
 
