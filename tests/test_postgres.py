@@ -12,7 +12,6 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import optuna
@@ -20,7 +19,7 @@ import pandas as pd
 import pytest
 import regression_guard as guard
 from optuna.trial import TrialState
-from test_sweep import FAST, ROOT, STUDY, _env, _fake_context, _fake_score, _finished, _worker
+from test_sweep import FAST, ROOT, STUDY, _env, _fake_context, _fake_score, _finished, _worker, kill_mid_trial
 
 from ablations import sweep
 from genil.cli import main as genil_main
@@ -60,42 +59,26 @@ def _wait_all(workers: list[subprocess.Popen], timeout: float = 600) -> list[str
     return outputs
 
 
-def _sweep_rows_once(results: Path, trials) -> None:
-    """Every finished trial's seeds have their tidy rows, each (seed, metric) exactly once."""
+def _sweep_rows_once(results: Path, study) -> None:
+    """Every finished trial's reported seeds have their tidy rows, each (seed, metric) exactly once.
+
+    The killed trial's variant may hold more: a seed it finished before the kill is still in the table, while its
+    rerun (same parameters, same variant) may be pruned sooner, the pruner having seen more trials by then.
+    """
     runs = read_table(table_path(results / "sweeps", "smoke"))
     assert not runs.duplicated(list(RUN_KEY)).any()
-    for trial in trials:
-        rows = runs[runs["variant"] == trial.user_attrs["variant"]]
-        assert set(rows["seed"]) == set(trial.user_attrs["seeds"][: len(trial.intermediate_values)]), trial.number
-        assert rows.groupby(["seed", "metric"]).size().eq(1).all(), trial.number
-
-
-def _kill_mid_trial(url: str, workers: list[subprocess.Popen], timeout: float = 300) -> tuple[dict, int]:
-    """SIGKILL the worker of a RUNNING trial that has finished one of its seeds; returns the completed trials then.
-
-    The worker is frozen (SIGSTOP) before the trial's state is read again, so the trial cannot end between that
-    look and the kill; if it had ended already, the worker goes on (SIGCONT) and another trial is awaited.
-    """
-    by_pid = {w.pid: w for w in workers}
-    deadline = time.monotonic() + timeout  # generous: the machine may be shared
-    while time.monotonic() < deadline and all(w.poll() is None for w in workers):
-        try:
-            study = _study(url)
-        except KeyError:  # not created yet
-            time.sleep(0.2)
+    killed = {t.user_attrs.get("variant") for t in study.get_trials(states=(TrialState.FAIL,))}
+    for trial in _finished(study):
+        if not trial.intermediate_values:
             continue
-        complete = study.get_trials(states=(TrialState.COMPLETE,))
-        for trial in study.get_trials(states=(TrialState.RUNNING,)):
-            pid = int(trial.user_attrs.get("worker", ":0").rsplit(":", 1)[1])
-            if complete and trial.intermediate_values and pid in by_pid:
-                by_pid[pid].send_signal(signal.SIGSTOP)
-                if _study(url).trials[trial.number].state == TrialState.RUNNING:
-                    by_pid[pid].send_signal(signal.SIGKILL)
-                    by_pid[pid].wait(timeout=30)
-                    return {t.number: (t.value, t.params) for t in complete}, trial.number
-                by_pid[pid].send_signal(signal.SIGCONT)
-        time.sleep(0.05)
-    pytest.fail("no worker was mid-trial before the study ended or the time ran out")
+        seeds = set(trial.user_attrs["seeds"])
+        reported = set(trial.user_attrs["seeds"][: len(trial.intermediate_values)])
+        rows = runs[runs["variant"] == trial.user_attrs["variant"]]
+        if trial.user_attrs["variant"] in killed:
+            assert reported <= set(rows["seed"]) <= seeds, trial.number
+        else:
+            assert set(rows["seed"]) == reported, trial.number
+        assert rows.groupby(["seed", "metric"]).size().eq(1).all(), trial.number
 
 
 def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(postgres, run_cache, tmp_path, capsys):
@@ -105,7 +88,7 @@ def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(p
     command = _worker(run_cache, results, "--trials", "6", "--seeds", "2", "--heldout-seeds", "0", "--heartbeat", "1",
                       "--storage", url)
     workers = [_spawn(command, tmp_path / f"worker{i}.log") for i in range(3)]
-    before, killed = _kill_mid_trial(url, workers)
+    before, killed = kill_mid_trial(lambda: _study(url), workers)
     survivors = [w for w in workers if w.returncode != -signal.SIGKILL]
     assert len(survivors) == 2
     assert _study(url).trials[killed].state == TrialState.RUNNING, "the trial ended before the kill landed"
@@ -124,7 +107,7 @@ def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(p
     assert [t.params for t in finished].count(failed[0].params) == 1, "the killed trial's parameters are run again"
     assert len({tuple(sorted(t.params.items())) for t in finished}) == 6, "two trials drew the same parameters"
     assert len({t.user_attrs["worker"] for t in finished}) >= 2, "the trials were not shared between workers"
-    _sweep_rows_once(results, [t for t in finished if t.intermediate_values])
+    _sweep_rows_once(results, study)
     table = pd.read_parquet(results / "smoke" / "sweep_trials.parquet")
     assert table["state"].isin(["COMPLETE", "PRUNED"]).sum() == 6
     assert table.set_index("trial")["note"][killed].startswith("stale:")

@@ -61,6 +61,37 @@ def _finished(study):
     return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
 
 
+def kill_mid_trial(load_study, workers: list[subprocess.Popen], timeout: float = 300) -> tuple[dict, int]:
+    """SIGKILL the worker of a RUNNING trial that has finished one of its seeds; returns the completed trials then.
+
+    ``load_study``: a fresh view of the shared study on each call (None, or KeyError, until it exists). The
+    worker is frozen (SIGSTOP) before the trial's state is read again, so the trial cannot end between that
+    look and the kill; if it had ended already, the worker goes on (SIGCONT) and another trial is awaited.
+    """
+    by_pid = {w.pid: w for w in workers}
+    deadline = time.monotonic() + timeout  # generous: the machine may be shared
+    while time.monotonic() < deadline and all(w.poll() is None for w in workers):
+        try:
+            study = load_study()
+        except KeyError:  # not created yet
+            study = None
+        if study is None:
+            time.sleep(0.2)
+            continue
+        complete = study.get_trials(states=(TrialState.COMPLETE,))
+        for trial in study.get_trials(states=(TrialState.RUNNING,)):
+            pid = int(trial.user_attrs.get("worker", ":0").rsplit(":", 1)[1])
+            if complete and trial.intermediate_values and pid in by_pid:
+                by_pid[pid].send_signal(signal.SIGSTOP)
+                if load_study().trials[trial.number].state == TrialState.RUNNING:
+                    by_pid[pid].send_signal(signal.SIGKILL)
+                    by_pid[pid].wait(timeout=30)
+                    return {t.number: (t.value, t.params) for t in complete}, trial.number
+                by_pid[pid].send_signal(signal.SIGCONT)
+        time.sleep(0.05)
+    pytest.fail("no worker was mid-trial before the study ended or the time ran out")
+
+
 # ----------------------------------------------------------------------------
 # Search space
 
@@ -285,30 +316,14 @@ def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
     command = _worker(cache, tmp_path / "results", "--trials", "4", "--seeds", "2", "--heldout-seeds", "0",
                       "--storage", f"journal:{journal}", "--heartbeat", "0.5")
     worker = subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 90
-    before = {}
     try:
-        while time.monotonic() < deadline and worker.poll() is None:
-            if journal.exists():
-                try:
-                    study = _journal_study(journal)
-                except KeyError:  # the study is not created yet
-                    study = None
-                if study is not None:
-                    complete = study.get_trials(states=(TrialState.COMPLETE,))
-                    running = study.get_trials(states=(TrialState.RUNNING,))
-                    if complete and running and running[0].intermediate_values:  # mid-trial: one seed done
-                        before = {t.number: (t.value, t.params) for t in complete}
-                        worker.send_signal(signal.SIGKILL)
-                        break
-            time.sleep(0.1)
+        before, killed = kill_mid_trial(lambda: _journal_study(journal) if journal.exists() else None, [worker], 90)
     finally:
-        if worker.poll() is None and not before:
+        if worker.poll() is None:
             worker.kill()
         worker.wait(timeout=30)
-    assert before, "the worker finished or never reached a second trial before it could be killed"
     assert worker.returncode == -signal.SIGKILL
-    assert _journal_study(journal).get_trials(states=(TrialState.RUNNING,)), "the trial ended before the kill landed"
+    assert _journal_study(journal).trials[killed].state == TrialState.RUNNING, "the trial ended before the kill landed"
 
     restart = subprocess.run(command, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert restart.returncode == 0, restart.stderr[-2000:]
@@ -318,7 +333,7 @@ def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
         assert study.trials[number].state == TrialState.COMPLETE
         assert (study.trials[number].value, study.trials[number].params) == (value, params)
     failed = [t for t in study.trials if t.state == TrialState.FAIL]
-    assert len(failed) == 1 and failed[0].number not in before
+    assert [t.number for t in failed] == [killed]
     rerun = [t for t in _finished(study) if t.params == failed[0].params]  # the killed trial's parameters, run again
     assert len(rerun) == 1
     notes = pd.read_parquet(tmp_path / "results" / "smoke" / "sweep_trials.parquet").set_index("trial")["note"]
