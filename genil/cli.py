@@ -156,7 +156,7 @@ def _check_bootstrap_seed(seed: int) -> None:
 
 
 def cmd_leaderboard(args: argparse.Namespace) -> int:
-    from genil.reports import write_leaderboard
+    from genil.leaderboard import write_leaderboard
 
     _check_bootstrap_seed(args.bootstrap_seed)
     print(write_leaderboard(args.results_dir, args.preset, seed=args.bootstrap_seed, unit=args.unit))

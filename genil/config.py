@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import types
 import typing
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from genil.checks import bounded, check_fields
+from genil.dataclass_io import field_values, parse_value, to_plain
 from genil.errors import ConfigError, require
 from genil.presets import preset_values
 from genil.ranking import SnippetConfig
@@ -282,7 +282,8 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ExperimentConfig:
-        return from_dict(cls, data, "config")
+        """A stored (complete) config; a missing or unknown field is a :class:`ConfigError`."""
+        return _experiment_from_dict(data, defaults=False)
 
 
 def preset(name: str, task_name: str) -> ExperimentConfig:
@@ -293,7 +294,7 @@ def preset(name: str, task_name: str) -> ExperimentConfig:
 def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
     """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
     data = _apply_overrides(preset_values(preset_name, task_name), overrides)
-    return from_dict(ExperimentConfig, data, "config", defaults=True)
+    return _experiment_from_dict(data, defaults=True)
 
 
 def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
@@ -332,7 +333,7 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
                 known = ", ".join(f.name for f in dataclasses.fields(cls))
                 raise ConfigError(f"override {key!r}: {'.'.join(path[:depth])} has no field {name!r} (fields: {known})")
             if depth == len(path) - 1:
-                node[name] = _parse_value(raw, hints[name], key)
+                node[name] = parse_value(raw, hints[name], key)
             else:
                 cls = hints[name]
                 if not dataclasses.is_dataclass(cls):
@@ -341,116 +342,15 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
     return data
 
 
-# ----------------------------------------------------------------------------
-# (De)serialisation: plain JSON-able dicts, tuples as lists.
-
-
 def to_dict(obj: Any) -> Any:
+    """``obj`` as plain JSON-able data; an :class:`ExperimentConfig` flat (its method sections beside the core's)."""
     if isinstance(obj, ExperimentConfig):
-        return {"preset": obj.preset, "task": obj.task, **{n: to_dict(v) for n, v in obj.sections().items()}}
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (tuple, list)):
-        return [to_dict(v) for v in obj]
-    return obj
+        return {"preset": obj.preset, "task": obj.task, **{n: to_plain(v) for n, v in obj.sections().items()}}
+    return to_plain(obj)
 
 
-def from_dict(cls: type, data: Any, where: str, *, defaults: bool = False) -> Any:
-    """Build dataclass ``cls`` from ``data``; unknown or mistyped keys raise ConfigError.
-
-    With ``defaults=True`` missing keys take the dataclass defaults (presets);
-    otherwise every field must be present (stored configs are complete).
-    """
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}")
-    if cls is ExperimentConfig:
-        hints: dict[str, Any] = {"preset": str, "task": str, **section_types()}
-    else:
-        hints = typing.get_type_hints(cls)
-        hints = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(hints)
-    if unknown:
-        raise ConfigError(f"{where} has unknown field(s) {sorted(unknown)}; known: {sorted(hints)}")
-    kwargs = {}
-    for name, hint in hints.items():
-        if name not in data:
-            if defaults:
-                if dataclasses.is_dataclass(hint):
-                    kwargs[name] = from_dict(hint, {}, f"{where}.{name}", defaults=True)
-                continue
-            raise ConfigError(f"{where} is missing field {name!r}")
-        kwargs[name] = _coerce(data[name], hint, f"{where}.{name}", defaults)
-    if cls is ExperimentConfig:
-        kwargs["methods"] = {name: kwargs.pop(name) for name in list(kwargs) if name not in ("preset", "task", *CORE_SECTIONS)}
-    try:
-        return cls(**kwargs)
-    except ConfigError as error:
-        # A nested section names its fields by its own name ("ppo.batch_size"): say which one ("policy.ppo.batch_size").
-        section = where.removeprefix("config.")
-        short = section.rsplit(".", 1)[-1] + "."
-        if "." in section and str(error).startswith(short):
-            raise ConfigError(section + str(error)[len(short) - 1:]) from None
-        raise
-
-
-def _coerce(value: Any, hint: Any, where: str, defaults: bool) -> Any:
-    if dataclasses.is_dataclass(hint):
-        return from_dict(hint, value, where, defaults=defaults)
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _coerce(value, inner[0], where, defaults)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} must be a list, got {value!r}")
-        return tuple(_coerce(v, args[0], where, defaults) for v in value)
-    if origin is typing.Literal:
-        if value not in args:
-            raise ConfigError(f"{where} must be one of {list(args)}, got {value!r}")
-        return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    return value
-
-
-def _parse_value(raw: str, hint: Any, key: str) -> Any:
-    """Parse an override string into a JSON-like value of the annotated type."""
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if raw.lower() in ("none", "null") and type(None) in args:
-            return None
-        hint = next(a for a in args if a is not type(None))
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-    try:
-        if origin is tuple:
-            return [_parse_value(part.strip(), args[0], key) for part in raw.split(",") if part.strip()]
-        if hint is bool:
-            lowered = raw.lower()
-            if lowered not in ("true", "false", "1", "0"):
-                raise ValueError(raw)
-            return lowered in ("true", "1")
-        if hint is int:
-            return int(raw)
-        if hint is float:
-            return float(raw)
-    except ValueError:
-        raise ConfigError(f"override {key}={raw!r}: expected a value of type {getattr(hint, '__name__', hint)}") from None
-    return raw
+def _experiment_from_dict(data: Any, *, defaults: bool) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from its flat dict; the method sections go into ``methods``."""
+    kwargs = field_values({"preset": str, "task": str, **section_types()}, data, "config", defaults=defaults)
+    methods = {name: kwargs.pop(name) for name in list(kwargs) if name not in ("preset", "task", *CORE_SECTIONS)}
+    return ExperimentConfig(**kwargs, methods=methods)

@@ -106,12 +106,13 @@ class RunResult:
     cached_stages: list[str] = field(default_factory=list)
 
 
-def run_key(spec: RunSpec, config: ExperimentConfig, imported_sha256: str | None = None) -> str:
-    """``imported_sha256``: the demo file's sha256 when ``spec.demos`` names an imported set; ``spec`` resolved."""
+def _run_key(spec: RunSpec, config: ExperimentConfig, task: Task, method: Method, imported_sha256: str | None) -> str:
+    """The content hash naming a run's cache directory: what its results depend on, nothing else.
+
+    ``spec`` resolved; ``imported_sha256``: the demo file's sha256 when ``spec.demos`` names an imported set.
+    """
     if spec.demonstrator is None:
         raise ValueError(f"run {spec.label()}: resolve its demonstrator first (RunSpec.resolved)")
-    method = get_method(spec.method)
-    task = get_task(spec.task)
     if spec.demos is not None and imported_sha256 is None:
         raise ValueError(f"run {spec.label()} uses imported demos {spec.demos!r}: pass their sha256")
     demos = (demos_key(task, config.demos, spec.demonstrator) if spec.demos is None
@@ -311,9 +312,9 @@ def resolve_run(spec: RunSpec, cache_dir: Path) -> RunContext:
     config = spec.config()
     spec = spec.resolved(config)
     imported = None if spec.demos is None else load_imported_demos(cache_dir, spec.task, spec.demos)
-    key = run_key(spec, config, None if imported is None else imported.metadata["sha256"])
-    return RunContext(spec, config, get_task(spec.task), get_method(spec.method), key,
-                      run_directory(cache_dir, spec, key), imported)
+    task, method = get_task(spec.task), get_method(spec.method)
+    key = _run_key(spec, config, task, method, None if imported is None else imported.metadata["sha256"])
+    return RunContext(spec, config, task, method, key, run_directory(cache_dir, spec, key), imported)
 
 
 def preflight(spec: RunSpec, results_dir: Path, cache_dir: Path) -> None:

@@ -6,7 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil.reports import calibrated_scores, write_leaderboard
+from genil.leaderboard import write_leaderboard
+from genil.reports import calibrated_scores
 from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
 from paper_figures.__main__ import main as figures_main
 

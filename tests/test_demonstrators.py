@@ -13,7 +13,8 @@ from genil.data import DemoSet, Trajectory
 from genil.demos import check_order, checkpoint_path, demos_dir, load_or_create_demos, normalizer_path, room_above_good
 from genil.errors import ConfigError, DataError, GenilError
 from genil.grid import expand
-from genil.reports import unit_means, write_comparison, write_leaderboard
+from genil.leaderboard import write_leaderboard
+from genil.reports import unit_means, write_comparison
 from genil.results import RUN_COLUMNS, read_table
 from genil.tasks import get_task
 

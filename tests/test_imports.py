@@ -14,7 +14,7 @@ from genil.demos import summarise
 from genil.errors import DataError
 from genil.imports import imported_dir, load_imported_demos
 from genil.results import load_points
-from genil.runner import RunSpec, run_key
+from genil.runner import RunSpec, resolve_run
 from genil.store import file_sha256
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
@@ -246,7 +246,7 @@ def test_run_and_grid_learn_from_the_imported_set(tmp_path, capsys, fixture_set)
     sha256 = file_sha256(imported_dir(cache, "halfcheetah", "mine") / "demos.npz")
     assert config["spec"]["demos"] == "mine" and config["imported_demos"] == {"name": "mine", "sha256": sha256}
     spec = RunSpec("halfcheetah", "genil", 0, "smoke", demonstrator=0)
-    assert config["key"] != run_key(spec, spec.config())
+    assert config["key"] != resolve_run(spec, cache).key
 
     assert main(["grid", "--tasks", "halfcheetah", "--methods", "genil", "--demos", "mine", *common]) == 0
     assert "(cached: fit, extrapolation)" in capsys.readouterr().out

@@ -169,7 +169,7 @@ def test_views_do_not_import_torch() -> None:
     import sys
 
     modules = ["paper_figures.__main__", "paper_figures.table1", "paper_figures.figure3", "paper_figures.figure4",
-               "paper_figures.figure5", "paper_figures.demonstrators", "genil.reports"]
+               "paper_figures.figure5", "paper_figures.demonstrators", "genil.reports", "genil.leaderboard"]
     code = (f"import sys; import {', '.join(modules)}; from genil.cli import build_parser; build_parser(); "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,

@@ -39,7 +39,7 @@ from stable_baselines3 import PPO
 from genil.data import DemoSet
 from genil.results import POINT_COLUMNS, POINTS_FILE, RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
 from genil.reward import RewardModel
-from genil.runner import RunSpec, execute, run_directory, run_key
+from genil.runner import RunSpec, execute, resolve_run
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK = "halfcheetah"
@@ -174,7 +174,7 @@ def test_sigkill_during_reward_learning_then_rerun_equals_an_uninterrupted_run(t
     argv = killed.argv("run", "--task", TASK, "--method", "genil", "--seed", "0", "--preset", "smoke",
                        *(f"--set={o}" for o in FIT_OVERRIDES))
     spec = RunSpec(TASK, "genil", 0, "smoke", FIT_OVERRIDES, demonstrator=guard.DEMONSTRATORS[TASK])
-    directory = run_directory(killed.cache, spec, run_key(spec, spec.config()))
+    directory = resolve_run(spec, killed.cache).directory
 
     process = spawn(argv, tmp_path / "proc")
     kill_when(process, file_contains(directory / "log.txt", r"epoch 1/8\b"), "the first reward epoch finished")
@@ -284,7 +284,7 @@ def test_sigkill_during_ppo_then_rerun_equals_an_uninterrupted_run(tmp_path):
     args = ["run", "--task", TASK, "--method", "trex", "--seed", "0", "--preset", "smoke", "--stage", "all",
             "--set", "policy.updates=40"]  # PPO long enough to log progress (every 5 s)
     spec = RunSpec(TASK, "trex", 0, "smoke", ("policy.updates=40",), demonstrator=guard.DEMONSTRATORS[TASK])
-    directory = run_directory(killed.cache, spec, run_key(spec, spec.config()))
+    directory = resolve_run(spec, killed.cache).directory
     process = spawn(killed.argv(*args), tmp_path / "proc")
     kill_when(process, file_contains(directory / "log.txt", rf"PPO {TASK}: \d+/40 updates"), "PPO progress", 300)
     assert (directory / "fit.json").is_file() and not (directory / "policy_0.json").exists()

@@ -8,7 +8,8 @@ import pytest
 
 from genil.cli import main
 from genil.errors import DataError
-from genil.reports import comparison_paths, fmt, write_comparison, write_leaderboard
+from genil.leaderboard import write_leaderboard
+from genil.reports import comparison_paths, fmt, write_comparison
 from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
 
 BOARD_HEADER = ["rank", "method", "IQM score", "95% CI", "IQM calibrated", "n units", "demonstrators", "mean return",

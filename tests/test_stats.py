@@ -1,4 +1,4 @@
-"""Tests for genil.stats: tests, effect sizes, bootstrap intervals, verdicts."""
+"""Tests for genil.stats and genil.significance: tests, effect sizes, bootstrap intervals, verdicts."""
 
 from __future__ import annotations
 
@@ -9,18 +9,15 @@ import pandas as pd
 import pytest
 
 from genil.errors import ConfigError, DataError
+from genil.significance import compare_by_task, compare_samples, holm_correct, verdict
 from genil.stats import (
     bootstrap_ci,
     cliffs_delta,
     cohens_d,
-    compare_by_task,
-    compare_samples,
-    holm_correct,
     iqm,
     probability_of_improvement,
     stratified_bootstrap_ci,
     stratified_probability_of_improvement,
-    verdict,
 )
 
 

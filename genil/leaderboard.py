@@ -1,0 +1,191 @@
+"""The leaderboard: ``results/LEADERBOARD.md``, one section per preset, regenerated whole from the tidy tables.
+
+Statistical units and the calibrated score are described in :mod:`genil.reports`.
+
+Scores are demonstrator-normalised true returns,
+``(R - R_bad) / (R_good - R_bad)``. Per task: interquartile mean over
+units with a percentile bootstrap CI; across tasks: the stratified
+bootstrap of the IQM (units resampled within each task), as in rliable.
+The ``oracle`` and ``random_reward`` calibration rows are shown in their own
+block, never ranked or aggregated.
+
+Bootstraps are seeded from ``(seed, preset, task, method)`` with
+:func:`genil.seeding.make_rng`, so adding a method or task leaves the other
+intervals unchanged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.registry import CALIBRATION
+from genil.reports import (
+    BOARD_METRICS,
+    CONFIDENCE,
+    MISSING,
+    N_RESAMPLES,
+    SCORE,
+    calibrated_scores,
+    ci_text,
+    describe_unit,
+    fmt,
+    join_sorted,
+    markdown_table,
+    mean_extrapolation,
+    natural_key,
+    order_methods,
+    order_presets,
+    order_tasks,
+    provenance,
+    unit_means,
+)
+from genil.results import RUNS_FILE, load_runs, table_path
+from genil.seeding import make_rng
+from genil.significance import AGGREGATE
+from genil.stats import bootstrap_ci, iqm, stratified_bootstrap_ci
+from genil.store import write_text
+
+LEADERBOARD_FILE = "LEADERBOARD.md"
+
+
+def _iqm(x: np.ndarray) -> float:
+    """IQM of ``x``; NaN when it is empty or holds a NaN (e.g. a missing calibration row)."""
+    return float(iqm(x)) if x.size and np.isfinite(x).all() else np.nan
+
+
+def _presets(results_dir: Path, preset: str) -> list[str]:
+    found = [p.parent.name for p in Path(results_dir).glob(f"*/{RUNS_FILE}")]
+    return order_presets({*found, preset})
+
+
+def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, calibrated: pd.DataFrame,
+                  preset: str, seed: int, unit: str) -> str:
+    """One task's ranking (IQM of the normalised score with a bootstrap CI, the calibrated score, the
+    extrapolation metrics), then the calibration rows in their own, unranked block."""
+    entries = []
+    for method in order_methods(runs.loc[runs["task"] == task, "method"]):
+        mine = runs[(runs["task"] == task) & (runs["method"] == method)]
+        x = unit_means(mine[(mine["stage"] == "policy") & (mine["metric"] == SCORE)], unit)["value"].to_numpy(np.float64)
+        estimate = _iqm(x)
+        low, high = bootstrap_ci(x, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
+                                 seed=make_rng("leaderboard", seed, preset, task, method))
+        second = calibrated.loc[(calibrated["task"] == task) & (calibrated["method"] == method), "calibrated"]
+        mean_return = float(mine.loc[mine["metric"] == "return_mean", "value"].mean())
+        corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
+        cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in BOARD_METRICS]
+        entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high), fmt(_iqm(second.to_numpy(np.float64)), 3),
+                                           str(x.size), join_sorted(mine["demonstrator"].astype(int)), fmt(mean_return),
+                                           *cells]))
+    methods = [e for e in entries if e[1] not in CALIBRATION]
+    ranked = sorted(methods, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
+    rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
+    header = ["rank", "method", "IQM score", "95% CI", "IQM calibrated", "n units", "demonstrators", "mean return",
+              "Spearman", "Kendall", "partial Spearman (length)", "Spearman above good", "above good ranked above"]
+    text = f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
+    references = [[f"`{m}`", *cells] for _, m, cells in entries if m in CALIBRATION]
+    if references:
+        text += "\nCalibration (reference policies through the same policy stage, not ranked):\n\n"
+        text += markdown_table(header[1:], references)
+    missing = [f"`{m}`" for m in CALIBRATION if m not in {e[1] for e in entries}]
+    if missing and (calibrated["task"] == task).any():  # only where there are policy scores to calibrate
+        text += (f"\nNo {' or '.join(missing)} calibration rows for this task (runs made before they existed, or "
+                 f"not run), so the calibrated score is {MISSING}; add them with `python -m genil grid --tasks {task} "
+                 f"--methods {' '.join(CALIBRATION)} --preset {preset} --stage policy`.\n")
+    return text
+
+
+def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int, unit: str) -> str:
+    """Across tasks: IQM of all normalised scores, stratified bootstrap over tasks; only methods on every task."""
+    tasks = order_tasks(scores["task"])
+    entries, incomplete = [], []
+    scores = unit_means(scores, unit)
+    for method in order_methods(set(scores["method"]) - set(CALIBRATION)):
+        mine = scores[scores["method"] == method]
+        have = set(mine["task"])
+        if have != set(tasks):
+            incomplete.append(f"`{method}` ({len(have)} of {len(tasks)} tasks)")
+            continue
+        by_task = {t: mine.loc[mine["task"] == t, "value"].to_numpy(np.float64) for t in tasks}
+        estimate, low, high = stratified_bootstrap_ci(by_task, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE,
+                                                      seed=make_rng("leaderboard", seed, preset, AGGREGATE, method))
+        if min(len(x) for x in by_task.values()) < 2:  # one unit on a task says nothing about its variability
+            low = high = np.nan
+        entries.append((estimate, method, low, high, len(mine)))
+    entries.sort(key=lambda e: -e[0])
+    rows = [[str(i + 1), f"`{m}`", fmt(e, 3), ci_text(lo, hi), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
+    text = f"### Aggregate across tasks ({', '.join(tasks)})\n\n"
+    header = ["rank", "method", "IQM score", "95% CI", "units (all tasks)"]
+    text += markdown_table(header, rows, "rlrrr") if rows else "No method has scores on every task.\n"
+    if incomplete:
+        text += f"\nNot aggregated (scores missing on some tasks): {', '.join(incomplete)}.\n"
+    return text
+
+
+def _preset_section(results_dir: Path, preset: str, seed: int, unit: str) -> str:
+    table = load_runs(results_dir, preset, variant=None)
+    runs = table[table["variant"] == "default"]
+    variants = sorted(set(table["variant"]) - {"default"}, key=natural_key)
+    lines = [f"## Preset `{preset}`", ""]
+    if runs.empty:
+        return "\n".join(lines + [f"No default-variant runs (variants present: {join_sorted(variants)}).", ""])
+    scores = runs[(runs["stage"] == "policy") & (runs["metric"] == SCORE)]
+    lines += [
+        f"- made from: `{table_path(results_dir, preset)}`",
+        f"- {provenance(runs)}; {len(scores)} evaluated policies",
+    ]
+    if variants:
+        lines.append(f"- ablation variants in the table, not ranked here: {', '.join(f'`{v}`' for v in variants)}")
+    lines.append("")
+    if not scores.empty:
+        lines.append(_aggregate_section(scores, preset, seed, unit))
+    else:
+        lines += ["No policy scores yet (run the policy stage); methods below are unranked.", ""]
+    correlations = mean_extrapolation(runs)
+    calibrated = calibrated_scores(runs, unit)
+    for task in order_tasks(runs["task"]):
+        lines.append(_task_section(task, runs, correlations, calibrated, preset, seed, unit))
+    return "\n".join(lines)
+
+
+def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: str = "run") -> str:
+    """Regenerate ``results_dir/LEADERBOARD.md``, one section per preset present; returns its text.
+
+    ``preset`` must have results (else :class:`DataError`); the other presets
+    found under ``results_dir`` are regenerated beside it so that one run of
+    the command never drops another preset's section. ``seed`` seeds every
+    bootstrap; ``unit`` is ``run`` or ``demonstrator`` (see the module docstring).
+    """
+    load_runs(results_dir, preset, variant=None)  # the requested preset must exist
+    unit_flag = "" if unit == "run" else f" --unit {unit}"
+    header = [
+        "# genil-bench leaderboard",
+        "",
+        f"Regenerated by `python -m genil leaderboard --preset {preset} --results-dir {results_dir} "
+        f"--bootstrap-seed {seed}{unit_flag}` from the tidy tables; do not edit by hand.",
+        "",
+        f"- **unit**: {describe_unit(unit)}; methods on one demonstrator learn from identical demos.",
+        "- **score**: demonstrator-normalised true return `(R - R_bad) / (R_good - R_bad)` with that unit's own "
+        "demos (0 = the bad demo, 1 = the good demo), per run the mean over its PPO models (BC: one policy per run).",
+        f"- **IQM score**: interquartile mean over units; **95% CI**: percentile bootstrap over units "
+        f"({N_RESAMPLES} resamples, seed {seed}), stratified by task for the aggregate.",
+        "- **IQM calibrated**: IQM over units of the second normalisation `(R - R_random) / (R_oracle - R_random)`, "
+        "where `R_oracle` and `R_random` are the mean true returns of the task's (and demonstrator's) `oracle` (PPO on the true reward) and "
+        "`random_reward` (PPO on an untrained reward net) calibration rows: 0 = what PPO makes of a reward that "
+        "learned nothing, 1 = what it makes of the true reward, both through the same policy stage and config. "
+        "The calibration rows are shown apart, never ranked or aggregated.",
+        "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over runs; "
+        "**partial Spearman (length)** controls for episode length. "
+        f"{MISSING} for BC, which learns no reward.",
+        "- **Spearman above good**: the same Spearman among the unseen trajectories whose true return exceeds "
+        "the good demo's; **above good ranked above**: the fraction of them whose learned return exceeds the good "
+        f"demo's; mean over the runs where defined, {MISSING} where none is (fewer than 3 such trajectories, "
+        "none at all, or runs made before these metrics existed).",
+        "",
+    ]
+    text = "\n".join(header) + "\n" + "\n".join(_preset_section(results_dir, p, seed, unit)
+                                                for p in _presets(results_dir, preset))
+    write_text(Path(results_dir) / LEADERBOARD_FILE, text)
+    return text
