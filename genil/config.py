@@ -53,8 +53,20 @@ class PPOConfig:
         check_fields(self, "ppo")
 
 
+class _UpdateBudget:
+    """PPO training length of a section with ``updates``, ``n_envs`` and ``ppo``: one update = ``n_envs * n_steps``."""
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.n_envs * self.ppo.n_steps
+
+    @property
+    def timesteps(self) -> int:
+        return self.updates * self.steps_per_update
+
+
 @dataclass(frozen=True)
-class DemoConfig:
+class DemoConfig(_UpdateBudget):
     """Demonstrator training and the trajectories recorded from its checkpoints.
 
     A demonstrator is identified by (task, this config, demonstrator seed);
@@ -125,17 +137,9 @@ class DemoConfig:
         """Every checkpoint that is saved: 0, checkpoint_every, ..., up to ``updates``."""
         return tuple(range(0, self.updates + 1, self.checkpoint_every))
 
-    @property
-    def steps_per_update(self) -> int:
-        return self.n_envs * self.ppo.n_steps
-
-    @property
-    def timesteps(self) -> int:
-        return self.updates * self.steps_per_update
-
 
 @dataclass(frozen=True)
-class PolicyConfig:
+class PolicyConfig(_UpdateBudget):
     """PPO on a learned reward, evaluated on the true return.
 
     ``n_models`` PPO policies are trained per learned reward (the paper's
@@ -168,14 +172,6 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         check_fields(self, "policy")
-
-    @property
-    def steps_per_update(self) -> int:
-        return self.n_envs * self.ppo.n_steps
-
-    @property
-    def timesteps(self) -> int:
-        return self.updates * self.steps_per_update
 
 
 CORE_SECTIONS: dict[str, type] = {
