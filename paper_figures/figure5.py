@@ -11,8 +11,11 @@ One figure per task, two panels over env steps, one line per method:
 
 Each unit (a seed, with its demonstrator where the table has one) is first
 averaged over its PPO models and over the episodes that ended in each PPO
-update; lines are the mean over units with a 95% bootstrap CI (seeded).
-Reward hacking shows as learned return up while true return goes down.
+update (an update where none ended keeps the unit's last value); lines are
+the mean over units with a 95% bootstrap CI (seeded). The right panel's
+axis is linear on [-1, 1] and logarithmic beyond, so an untrained reward's
+far-off values do not flatten the others. Reward hacking shows as learned
+return up while true return goes down.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import pandas as pd
 import seaborn as sns
+from matplotlib.ticker import FuncFormatter
 
 from genil.curves import CURVE_COLUMNS, CURVES_FILE, IDENTITY
 from genil.errors import DataError
@@ -46,7 +50,10 @@ def load_curves(results_dir: Path, preset: str, *, tasks: Sequence[str] | None =
 
 def per_update(curves: pd.DataFrame, points: pd.DataFrame | None) -> pd.DataFrame:
     """One row per (task, method, unit, update): mean ``true_return`` and ``learned_norm`` over models and episodes,
-    and ``env_step``, the last env step of that update over all units of the method (a common x per update)."""
+    and ``env_step``, the last env step of that update over all units of the method (a common x per update).
+
+    A unit none of whose episodes ended in an update carries its last value forward, so every update of a
+    method's line averages the same units."""
     curves = curves.copy()
     run = list(IDENTITY) + [c for c in unit_columns(curves) if c not in IDENTITY]
     curves["learned_norm"] = float("nan")
@@ -57,10 +64,17 @@ def per_update(curves: pd.DataFrame, points: pd.DataFrame | None) -> pd.DataFram
         merged = curves.merge(demos, on=[c for c in run if c in demos.columns], how="left")
         span = (merged["good"] - merged["bad"]).where(merged["good"] != merged["bad"])
         curves["learned_norm"] = ((merged["learned_return"] - merged["bad"]) / span).to_numpy()
-    keys = ["task", "method", *unit_columns(curves), "update"]
-    means = curves.groupby(keys, as_index=False)[["true_return", "learned_norm"]].mean()
+    unit = ["task", "method", *unit_columns(curves)]
+    values = ["true_return", "learned_norm"]
+    means = curves.groupby([*unit, "update"], as_index=False)[values].mean()
+    # An update in which none of a unit's episodes ended (a long Hopper episode spans several) keeps the unit's last
+    # value; otherwise the mean over units would jump with which units happen to be present.
+    grid = means[["task", "method", "update"]].drop_duplicates().merge(means[unit].drop_duplicates(), on=["task", "method"])
+    filled = grid.merge(means, on=[*unit, "update"], how="left").sort_values([*unit, "update"])
+    filled[values] = filled.groupby(unit)[values].ffill()
+    filled = filled.dropna(subset=["true_return"])  # before the unit's first episode ended
     last = curves.groupby(["task", "method", "update"], as_index=False)["env_step"].max()
-    return means.merge(last, on=["task", "method", "update"])
+    return filled.merge(last, on=["task", "method", "update"]).reset_index(drop=True)
 
 
 def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
@@ -84,6 +98,8 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
             sns.lineplot(learned, y="learned_norm", ax=right, legend=False, **line)
         for y in (0.0, 1.0):
             right.axhline(y, linestyle="--", color="0.5", linewidth=0.8)
+        right.set_yscale("symlog", linthresh=1.0)
+        right.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         left.set_ylabel("true return of training episodes")
         right.set_ylabel("learned return, (L − L_bad) / (L_good − L_bad)")
         for ax in (left, right):

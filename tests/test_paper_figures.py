@@ -247,6 +247,24 @@ def test_figure5_is_drawn_from_the_curves_table(tmp_path, monkeypatch) -> None:
     assert np.allclose(drawn["learned"][0], [0.05, 0.25, 0.45]) and drawn["legend"] == ["GenIL", "T-REX"]
 
 
+def test_figure5_carries_a_unit_forward_over_updates_where_none_of_its_episodes_ended() -> None:
+    """A long episode spans updates: the line must not jump because that unit is absent from some of them."""
+    import pandas as pd
+
+    from paper_figures import figure5
+
+    def episodes(seed, ends):  # ends: update -> true return of the one episode that ended in it
+        return [{"task": "hopper", "method": "genil", "demonstrator": seed, "seed": seed, "model": 0, "update": u,
+                 "env_step": 1000 * (u + 1), "learned_return": 0.0, "true_return": r} for u, r in ends.items()]
+
+    curves = pd.DataFrame(episodes(0, {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0}) + episodes(1, {0: 500.0, 2: 900.0})
+                          + episodes(2, {2: 100.0, 3: 200.0}))
+    rows = figure5.per_update(curves, None).set_index(["seed", "update"])["true_return"]
+    assert rows[1].to_dict() == {0: 500.0, 1: 500.0, 2: 900.0, 3: 900.0}  # kept, not dropped
+    assert rows[2].to_dict() == {2: 100.0, 3: 200.0}  # nothing before its first episode ended
+    assert rows[0].to_dict() == {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0}
+
+
 def test_figure5_without_curves_is_a_clear_error(tmp_path, capsys) -> None:
     (tmp_path / "small").mkdir()
     assert main(["figure5", "--preset", "small", "--results-dir", str(tmp_path), "--out", str(tmp_path)]) == 2
