@@ -320,16 +320,17 @@ def resolve_run(spec: RunSpec, cache_dir: Path) -> RunContext:
 def preflight(spec: RunSpec, results_dir: Path, cache_dir: Path) -> None:
     """Refuse, before any compute, a run whose rows could not be stored (see :func:`check_storable`)."""
     run = resolve_run(spec, cache_dir)
-    check_storable(run.spec, run.config, run.key, results_dir)
+    check_storable(run, results_dir)
 
 
-def check_storable(spec: RunSpec, config: ExperimentConfig, key: str, results_dir: Path) -> None:
-    """Refuse a resolved run whose variant label names another configuration, or whose tables are unreadable
+def check_storable(run: RunContext, results_dir: Path) -> None:
+    """Refuse a run whose variant label names another configuration, or whose tables are unreadable
     or hold this run under another config hash."""
-    check_variant(results_dir, spec.variant, config)
+    spec = run.spec
+    check_variant(results_dir, spec.variant, run.config)
     check_results(results_dir, spec.preset, {"preset": spec.preset, "task": spec.task, "method": spec.method,
                                              "variant": spec.variant, "demonstrator": spec.demonstrator,
-                                             "seed": spec.seed, "config_hash": key})
+                                             "seed": spec.seed, "config_hash": run.key})
 
 
 def check_horizon(demo_set: DemoSet, horizon: int | None) -> None:
@@ -357,7 +358,7 @@ def execute(
     check_stage(stage)
     run = resolve_run(spec, cache_dir)
     spec, config, imported, key, directory = run.spec, run.config, run.imported, run.key, run.directory
-    check_storable(spec, config, key, results_dir)
+    check_storable(run, results_dir)
     sha256 = None if imported is None else imported.metadata["sha256"]
     directory.mkdir(parents=True, exist_ok=True)
     log = make_log(directory / "log.txt", quiet=quiet)
