@@ -25,7 +25,7 @@ from genil.dataclass_io import field_values, parse_value, to_plain
 from genil.errors import ConfigError, require
 from genil.presets import preset_values
 from genil.ranking import SnippetConfig
-from genil.registry import PRESETS  # noqa: F401  (re-exported)
+from genil.registry import REGISTRY, method_class
 from genil.reward import RewardConfig
 from genil.tasks import get_task
 
@@ -185,8 +185,6 @@ def method_sections() -> dict[str, type]:
 
     Two methods may declare one section (D-REX reads BC's ``bc``) only with the same class.
     """
-    from genil.registry import REGISTRY, method_class
-
     sections: dict[str, type] = {}
     for name in REGISTRY:
         for section, cls in getattr(method_class(name), "config_sections", {}).items():

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from genil.errors import ConfigError, unknown_name
-from genil.registry import PRESETS
+from genil.registry import PRESETS, REGISTRY, method_class
 from genil.tasks import Task, get_task
 
 # PPO settings that learn quickly on HalfCheetah/Hopper at CPU budgets (smoke and small presets).
@@ -115,8 +115,6 @@ def preset_values(name: str, task_name: str) -> dict[str, Any]:
     """The preset's values as a (partial) config dict: the core's builder, then each method's ``preset_values``."""
     if name not in _PRESET_BUILDERS:
         raise ConfigError(unknown_name("preset", name, PRESETS))
-    from genil.registry import REGISTRY, method_class
-
     task = get_task(task_name)
     data: dict[str, Any] = {"preset": name, "task": task_name, **_PRESET_BUILDERS[name](task)}
     for method in REGISTRY:

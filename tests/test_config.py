@@ -2,8 +2,9 @@ import dataclasses
 
 import pytest
 
-from genil.config import PRESETS, ExperimentConfig, preset, with_overrides
+from genil.config import ExperimentConfig, preset, with_overrides
 from genil.errors import ConfigError, GenilError
+from genil.registry import PRESETS
 from genil.tasks import TASKS
 
 
