@@ -1,4 +1,4 @@
-"""``python -m genil``: demos (and demos import), run, grid, leaderboard, compare, db.
+"""``python -m genil``: demos (and demos import), run, grid, leaderboard, compare, plan, db.
 
 Bad input ends with one ``error:`` line naming the input and the fix, and
 exit status 2; nothing already stored is overwritten.
@@ -44,9 +44,9 @@ def _view(parser: argparse.ArgumentParser) -> None:
 
 
 def _unit(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--unit", choices=("run", "demonstrator"), default="run",
-                        help="statistical unit: one (demonstrator, seed) run, or one demonstrator (its runs averaged "
-                             "first) (default: run)")
+    parser.add_argument("--unit", choices=("demonstrator", "run"), default="demonstrator",
+                        help="statistical unit: one demonstrator (its seeds averaged first; the default), or one "
+                             "(demonstrator, seed) run, treating seeds as independent (the old seed-level analysis)")
 
 
 def cmd_demos(args: argparse.Namespace) -> int:
@@ -167,8 +167,39 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from genil.reports import write_comparison
 
     _check_bootstrap_seed(args.bootstrap_seed)
+    if args.plan is not None:
+        from genil.analysis_plan import default_plan_path, load_plan, write_plan_report
+
+        plan = load_plan(args.plan or default_plan_path(args.results_dir, args.preset))
+        print(write_plan_report(plan, args.results_dir))
+        return 0
+    if args.a is None or args.b is None:
+        raise GenilError("compare needs --a and --b (or --plan [PATH] to run the pre-specified analysis)")
     print(write_comparison(args.results_dir, args.preset, args.a, args.b, metric=args.metric, seed=args.bootstrap_seed,
                            unit=args.unit))
+    return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from genil.planner import plan_rows, plan_text
+    from genil.reports import comparison_rows, unit_means
+
+    if not 0.0 < args.power < 1.0 or not 0.0 < args.alpha < 1.0:
+        raise GenilError(f"--power and --alpha must lie in (0, 1), got {args.power} and {args.alpha}")
+    if args.seeds_per_demonstrator is not None and args.seeds_per_demonstrator < 1:
+        raise GenilError(f"--seeds-per-demonstrator must be >= 1, got {args.seeds_per_demonstrator}")
+    rows, _, _ = comparison_rows(args.results_dir, args.preset, args.a, args.b, args.metric)
+    rows = rows[np.isfinite(rows["value"])]
+    table, m = plan_rows(unit_means(rows), a=args.a, b=args.b, power=args.power, alpha=args.alpha,
+                         seeds=args.seeds_per_demonstrator)
+    command = ["python -m genil plan", "--preset", args.preset, "--a", args.a, "--b", args.b, "--metric", args.metric,
+               "--power", f"{args.power:g}", "--alpha", f"{args.alpha:g}"]
+    if args.seeds_per_demonstrator is not None:
+        command += ["--seeds-per-demonstrator", str(args.seeds_per_demonstrator)]
+    print(plan_text(table, m, a=args.a, b=args.b, metric=args.metric, power=args.power, alpha=args.alpha,
+                    seeds=args.seeds_per_demonstrator, command=command))
     return 0
 
 
@@ -251,15 +282,29 @@ def build_parser() -> argparse.ArgumentParser:
     _view(board)
     board.set_defaults(func=cmd_leaderboard)
 
-    compare = sub.add_parser("compare", help="statistical comparison of two methods")
+    compare = sub.add_parser("compare", help="statistical comparison of two methods (exploratory), or --plan")
     # Free names (not the registry's): the table says which methods it has, and the error lists them.
-    compare.add_argument("--a", required=True)
-    compare.add_argument("--b", required=True)
+    compare.add_argument("--a", default=None)
+    compare.add_argument("--b", default=None)
     compare.add_argument("--metric", default="normalized_score")
-    compare.add_argument("--bootstrap-seed", type=int, default=0)
+    compare.add_argument("--bootstrap-seed", type=int, default=0, help="seeds the bootstraps of --unit run")
+    compare.add_argument("--plan", nargs="?", const="", default=None, type=lambda text: Path(text) if text else "",
+                         metavar="PATH", help="run the pre-specified analysis in PATH (default: "
+                                              "<results-dir>/<preset>/analysis.toml) and write its one report")
     _unit(compare)
     _view(compare)
     compare.set_defaults(func=cmd_compare)
+
+    plan = sub.add_parser("plan", help="demonstrators a paired comparison needs, from the existing rows as a pilot")
+    plan.add_argument("--a", required=True)
+    plan.add_argument("--b", required=True)
+    plan.add_argument("--metric", default="normalized_score")
+    plan.add_argument("--power", type=float, default=0.8, help="power asked for (default: 0.8)")
+    plan.add_argument("--alpha", type=float, default=0.05, help="family-wise level before Holm (default: 0.05)")
+    plan.add_argument("--seeds-per-demonstrator", type=int, default=None,
+                      help="seeds per demonstrator of the planned run (default: the pilot's)")
+    _view(plan)
+    plan.set_defaults(func=cmd_plan)
 
     database = sub.add_parser("db", help="a local PostgreSQL server (pgserver) to try many workers on one machine")
     database.add_argument("action", choices=("start", "stop"))

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from genil.errors import DataError
+from genil.paired import MIN_DEMONSTRATORS, compare_paired
 from genil.registry import CALIBRATION, PRESETS, REGISTRY
 from genil.results import describe_available, load_runs, table_path
 from genil.significance import AGGREGATE, compare_by_task
@@ -220,38 +221,53 @@ def comparison_paths(results_dir: Path, preset: str, a: str, b: str, metric: str
     return stem.with_suffix(".md"), stem.with_suffix(".csv")
 
 
-def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: str = SCORE, seed: int = 0,
-                     unit: str = "run") -> str:
-    """Compare methods ``a`` and ``b`` on ``metric`` per task and across tasks; returns the Markdown.
+def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str, *,
+                    tasks: Sequence[str] | None = None,
+                    demonstrators: Sequence[int] | None = None) -> tuple[pd.DataFrame, list[str], list[str]]:
+    """The rows of ``metric`` for ``a`` and ``b`` on their common tasks (registry order), and the notes on what was left out.
 
-    Writes the Markdown report and the numbers as a CSV (one row per task plus
-    the ``aggregate`` row; columns of :func:`genil.significance.compare_by_task` plus
-    preset, metric, bootstrap seed). Tasks where only one of the two methods
-    has runs are skipped and named in the report, and so are the seeds whose
-    value is undefined (NaN, e.g. ``spearman_above_good`` with fewer than 3
-    trajectories above the good demo); none in common, or a method without
-    any rows, is a :class:`DataError` listing what exists.
+    Values that are undefined (NaN, e.g. ``spearman_above_good`` with fewer
+    than 3 trajectories above the good demo) and tasks where only one of the
+    two methods has runs are left out and named in the notes; ``tasks`` and
+    ``demonstrators`` (None: all) restrict the rows. No task in common, or a
+    method or demonstrator without any rows, is a :class:`DataError` listing what exists.
     """
-    rows = load_metric(results_dir, preset, metric, methods=[a, b])
+    rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks)
+    if demonstrators is not None:
+        kept = rows[rows["demonstrator"].isin(demonstrators)]
+        if kept.empty:
+            raise DataError(f"no {metric!r} rows of {a!r} or {b!r} in preset {preset!r} come from demonstrators "
+                            f"{join_sorted(demonstrators)}; the table has demonstrators "
+                            f"{join_sorted(rows['demonstrator'].astype(int))}: run those demonstrators first")
+        rows = kept
     # An undefined value (e.g. a correlation over < 3 trajectories) is no score: leave it out, say so.
     undefined = rows[~np.isfinite(rows["value"].to_numpy(np.float64))]
     rows = rows.drop(undefined.index)
     left_out = sorted({f"{t}/{m} seed {s}" for t, m, s in zip(undefined["task"], undefined["method"],
                                                              undefined["seed"].astype(int), strict=True)}, key=natural_key)
-    left_out_note = f"left out as undefined (NaN): {', '.join(left_out)}" if left_out else ""
+    notes = [f"left out as undefined (NaN): {', '.join(left_out)}"] if left_out else []
     per_method = {m: set(rows.loc[rows["method"] == m, "task"]) for m in (a, b)}
     common = order_tasks(per_method[a] & per_method[b])
     if not common:
         raise DataError(f"{a!r} and {b!r} have no task in common for {metric!r} in preset {preset!r}; "
-                        f"available: {describe_available(rows)}" + (f"; {left_out_note}" if left_out_note else ""))
+                        f"available: {describe_available(rows)}" + "".join(f"; {n}" for n in notes))
     skipped = order_tasks((per_method[a] | per_method[b]) - set(common))
+    notes += [f"skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []
     chosen = rows[rows["task"].isin(common)]
-    result = compare_by_task(unit_means(chosen, unit), a=a, b=b, seed=seed, n_resamples=N_RESAMPLES,
-                             confidence=CONFIDENCE)
+    order = {t: i for i, t in enumerate(common)}
+    return chosen.iloc[np.argsort([order[t] for t in chosen["task"]], kind="stable")], common, notes
+
+
+def models_text(*frames: pd.DataFrame) -> str:
+    """How many evaluated policies (rows) a run's value averages in each of ``frames`` (one metric each): ``"1"`` or ``"1–5"``."""
+    sizes = sorted({n for rows in frames for n in rows.groupby(["task", "method", "demonstrator", "seed"]).size()})
+    return str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}–{sizes[-1]}"
+
+
+def _seed_level(chosen: pd.DataFrame, common: list[str], a: str, b: str, seed: int) -> tuple[pd.DataFrame, list[str]]:
+    """The seed-level analysis (every run an independent sample): result rows and the report's lines."""
+    result = compare_by_task(unit_means(chosen), a=a, b=b, seed=seed, n_resamples=N_RESAMPLES, confidence=CONFIDENCE)
     result = result.set_index("task").loc[[*common, AGGREGATE]].reset_index()  # registry order, aggregate last
-    result.insert(0, "preset", preset)
-    result.insert(1, "metric", metric)
-    result["bootstrap_seed"] = seed
 
     def line(r) -> list[str]:  # r: one itertuples() row of the comparison
         return [f"`{r.task}`", str(int(r.n_a)), str(int(r.n_b)), fmt(r.mean_a, 3), fmt(r.mean_b, 3),
@@ -260,27 +276,75 @@ def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: 
 
     header = ["task", f"units {a}", f"units {b}", f"mean {a}", f"mean {b}", "diff", "95% CI of diff", "Welch p",
               "Mann–Whitney p", "Holm p", "Cohen's d", "Cliff's δ", f"P({a} > {b})", "verdict"]
-    sizes = sorted(set(chosen.groupby(["task", "method", "demonstrator", "seed"]).size()))
-    models = str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}–{sizes[-1]}"
-    md_path, csv_path = comparison_paths(results_dir, preset, a, b, metric)
-    text = "\n".join([
-        f"# `{a}` vs `{b}` on `{metric}` (preset `{preset}`)",
-        "",
-        f"Regenerated by `python -m genil compare --a {a} --b {b} --metric {metric} --preset {preset} "
-        f"--results-dir {results_dir} --bootstrap-seed {seed}{'' if unit == 'run' else f' --unit {unit}'}`; "
-        f"numbers also in `{csv_path.name}`.",
-        "",
-        f"- made from: `{table_path(results_dir, preset)}`; {provenance(chosen)}",
-        f"- unit: {describe_unit(unit)}; a run's value is the mean over its {models} evaluated policies; "
-        "diff = mean(a) − mean(b), 95% percentile bootstrap CI "
+    lines = [
+        f"- unit: {describe_unit('run')}, **treating seeds as independent** (seeds on one demonstrator share its "
+        "demos, so where the demonstrator carries variance these intervals are too narrow and the error rates are "
+        "not what they say); diff = mean(a) − mean(b), 95% percentile bootstrap CI "
         f"({N_RESAMPLES} resamples, seed {seed}); Welch's t and Mann–Whitney U two-sided; "
         "Holm correction across the task rows; P(a > b) = probability of improvement.",
         f"- **{AGGREGATE}** row: each task's units standardised by that task's pooled mean and SD, then pooled; "
         "its means and diff are in SD units and its CI is stratified by task.",
-        *([f"- skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []),
-        *([f"- {left_out_note}"] if left_out_note else []),
         "",
         markdown_table(header, [line(r) for r in result.itertuples()], "l" + "r" * 12 + "l"),
+    ]
+    return result, lines
+
+
+def _by_demonstrator(chosen: pd.DataFrame, common: list[str], a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
+    """The paired analysis over demonstrators: result rows and the report's lines."""
+    from genil.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table  # it builds on this module
+
+    result = compare_paired(unit_means(chosen), a=a, b=b, tasks=common)
+    lines = [
+        f"- unit: {describe_unit('demonstrator')}; " + METHOD_NOTE.format(min_demonstrators=MIN_DEMONSTRATORS),
+        f"- **{AGGREGATE}** row: every (task, demonstrator) difference divided by the SD of that task's units "
+        "(both methods), pooled over tasks; paired t over them.",
+        "",
+        primary_table(result, a, b),
+        MIXED_NOTE,
+        "",
+        mixed_table(result),
+    ]
+    return result, lines
+
+
+def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: str = SCORE, seed: int = 0,
+                     unit: str = "demonstrator") -> str:
+    """Compare methods ``a`` and ``b`` on ``metric`` per task and across tasks; returns the Markdown.
+
+    ``unit="demonstrator"`` (default): the paired analysis over demonstrators
+    (:func:`genil.paired.compare_paired`); ``unit="run"``: the seed-level
+    analysis (:func:`genil.significance.compare_by_task`), labelled as
+    treating seeds as independent; ``seed`` seeds its bootstraps. Writes the
+    Markdown report and the numbers as a CSV (one row per task plus the
+    ``aggregate`` row, plus preset and metric). Either is exploratory: the
+    pre-specified analysis is :mod:`genil.analysis_plan`. What is left out is
+    named (see :func:`comparison_rows`).
+    """
+    if unit not in UNITS:
+        raise DataError(f"unknown unit {unit!r}; choose one of: {', '.join(UNITS)}")
+    chosen, common, notes = comparison_rows(results_dir, preset, a, b, metric)
+    if unit == "run":
+        result, lines = _seed_level(chosen, common, a, b, seed)
+        result["bootstrap_seed"] = seed
+    else:
+        result, lines = _by_demonstrator(chosen, common, a, b)
+    result.insert(0, "preset", preset)
+    result.insert(1, "metric", metric)
+    md_path, csv_path = comparison_paths(results_dir, preset, a, b, metric)
+    flags = f" --bootstrap-seed {seed} --unit run" if unit == "run" else ""
+    text = "\n".join([
+        f"# `{a}` vs `{b}` on `{metric}` (preset `{preset}`)",
+        "",
+        f"Regenerated by `python -m genil compare --a {a} --b {b} --metric {metric} --preset {preset} "
+        f"--results-dir {results_dir}{flags}`; numbers also in `{csv_path.name}`. **Exploratory**: the "
+        "pre-specified analysis is `python -m genil compare --plan` (see the README).",
+        "",
+        f"- made from: `{table_path(results_dir, preset)}`; {provenance(chosen)}; "
+        f"a run's value is the mean over its {models_text(chosen)} evaluated policies",
+        *lines,
+        *[f"- {note}" for note in notes],
+        "",
     ])
     write_text(md_path, text)
     write_text(csv_path, result.to_csv(index=False))

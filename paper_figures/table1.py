@@ -1,10 +1,13 @@
 """Table 1: true return of the learned policies, tasks × methods, as Markdown and LaTeX (booktabs).
 
-Measured cells are the mean and sample std (ddof=1) of ``return_mean`` (each
-policy's mean true return over its evaluation episodes) over seeds × PPO
-models, with ``n`` the number of evaluated policies with a finite value
-(policies without one are listed under the table); the best mean of each
-row is bold. The calibration rows (``oracle``, ``random_reward``) follow in
+Measured cells are the mean and sample std (ddof=1) over demonstrators of
+``return_mean`` (each policy's mean true return over its evaluation
+episodes), each demonstrator's value the mean over its seeds × PPO models,
+with ``n`` the number of demonstrators (the independent unit; seeds on one
+demonstrator share its demos); only finite values count (policies without
+one are listed under the table), and a block below gives each cell's
+demonstrators × seeds, intraclass correlation and effective n. The best mean
+of each row is bold. The calibration rows (``oracle``, ``random_reward``) follow in
 their own block, never among the methods, and a normalised-score table gives
 per method the demonstrator-normalised score and the calibrated score
 ``(R - R_random) / (R_oracle - R_random)`` (mean over units). The paper's
@@ -21,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from genil.paired import demonstrator_means, nesting
 from genil.registry import CALIBRATION
 from genil.reports import (
     MISSING,
@@ -32,6 +36,7 @@ from genil.reports import (
     order_tasks,
     provenance,
     unit_columns,
+    unit_means,
 )
 from genil.results import load_runs, table_path
 from genil.store import write_text
@@ -44,10 +49,15 @@ Cells = dict[str, dict[str, tuple[float, float, int | None]]]
 """``cells[task][method] == (mean, std, n)``; ``n`` is None for literature values."""
 
 
+def finite_units(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per (task, method, demonstrator, seed): the mean of the finite ``value``s of tidy rows (runs with none left out)."""
+    return unit_means(rows[np.isfinite(rows["value"].to_numpy(np.float64))])
+
+
 def measured_cells(rows: pd.DataFrame) -> Cells:
-    """Mean, sample std and count of the finite ``value``s per (task, method) of tidy ``return_mean`` rows."""
-    finite = rows.assign(value=rows["value"].where(np.isfinite(rows["value"])))
-    stats = finite.groupby(["task", "method"])["value"].agg(["mean", "std", "count"])
+    """Mean, sample std and count over demonstrators of the demonstrator means per (task, method) of tidy rows."""
+    per_demonstrator = demonstrator_means(finite_units(rows))
+    stats = per_demonstrator.groupby(["task", "method"])["value"].agg(["mean", "std", "count"])
     cells: Cells = {}
     for (task, method), r in stats.iterrows():
         cells.setdefault(task, {})[method] = (float(r["mean"]), float(r["std"]), int(r["count"]))
@@ -64,6 +74,23 @@ def missing_values(rows: pd.DataFrame) -> list[str]:
         lines.append(f"{task}/{method}: {len(group)} of {total} policies have no finite {METRIC} (seeds {seeds}); "
                      f"rerun them with `python -m genil run --task {task} --method {method} --seed S --stage policy`")
     return lines
+
+
+def nesting_block(rows: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str]) -> str:
+    """Per task and method: demonstrators × seeds, the ICC of the runs' values and the effective n."""
+    units = finite_units(rows)
+    header = ["Task"] + [f"{method_label(m)} {c}" for m in methods for c in ("demonstrators × seeds", "ICC", "eff. n")]
+    body = []
+    for task in tasks:
+        row = [task_label(task)]
+        for method in methods:
+            mine = units[(units["task"] == task) & (units["method"] == method)]
+            cell = nesting(mine) if len(mine) else None
+            row += ([f"{cell['demonstrators']} × {cell['seeds']}", number(cell["icc"], 2), number(cell["n_eff"], 1)]
+                    if cell else [MISSING] * 3)
+        body.append(row)
+    return ("ICC: the share of a run's variance its demonstrator carries (one-way ANOVA; — with one seed per "
+            "demonstrator); eff. n = runs / (1 + (seeds − 1) ICC).\n\n" + markdown_table(header, body))
 
 
 def literature_cells() -> Cells:
@@ -172,11 +199,15 @@ def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str]
         f"# Table 1: policy performance (preset `{preset}`)",
         "",
         "True return of PPO policies trained on each learned reward (BC: the cloned policy): mean and sample std "
-        "over seeds × PPO models; n = number of evaluated policies; best mean per task in bold.",
+        "over demonstrators, each demonstrator's value the mean over its seeds × PPO models; n = number of "
+        "demonstrators (the independent unit); best mean per task in bold.",
         f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}`.",
         "",
         markdown(cells, task_list, method_list, with_n=True),
-        *([f"Not counted in n (no finite value): {'; '.join(missing)}.", ""] if missing else []),
+        *([f"Not counted (no finite value): {'; '.join(missing)}.", ""] if missing else []),
+        "## Units per cell",
+        "",
+        nesting_block(rows, task_list, method_list),
         "## Calibration (not ranked)",
         "",
         calibration_block(all_cells, task_list),
