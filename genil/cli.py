@@ -190,10 +190,9 @@ def cmd_plan(args: argparse.Namespace) -> int:
         raise GenilError(f"--power and --alpha must lie in (0, 1), got {args.power} and {args.alpha}")
     if args.seeds_per_demonstrator is not None and args.seeds_per_demonstrator < 1:
         raise GenilError(f"--seeds-per-demonstrator must be >= 1, got {args.seeds_per_demonstrator}")
-    rows, _, _ = comparison_rows(args.results_dir, args.preset, args.a, args.b, args.metric)
-    rows = rows[np.isfinite(rows["value"])]
-    table, m = plan_rows(unit_means(rows), a=args.a, b=args.b, power=args.power, alpha=args.alpha,
-                         seeds=args.seeds_per_demonstrator)
+    rows, tasks, _ = comparison_rows(args.results_dir, args.preset, args.a, args.b, args.metric)
+    table, m = plan_rows(unit_means(rows[np.isfinite(rows["value"])]), a=args.a, b=args.b, power=args.power,
+                         alpha=args.alpha, seeds=args.seeds_per_demonstrator, tasks=tasks)
     command = ["python -m genil plan", "--preset", args.preset, "--a", args.a, "--b", args.b, "--metric", args.metric,
                "--power", f"{args.power:g}", "--alpha", f"{args.alpha:g}"]
     if args.seeds_per_demonstrator is not None:

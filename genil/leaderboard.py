@@ -108,7 +108,7 @@ def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, cal
         corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
         cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in BOARD_METRICS]
         nested = _nesting_cells(units) if len(units) else [MISSING] * 3
-        entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high), fmt(_iqm(second.to_numpy(np.float64)), 3),
+        entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high, unit=f"{unit}s"), fmt(_iqm(second.to_numpy(np.float64)), 3),
                                            *nested, join_sorted(mine["demonstrator"].astype(int)), fmt(mean_return),
                                            *cells]))
     methods = [e for e in entries if e[1] not in CALIBRATION]
@@ -151,7 +151,7 @@ def _aggregate_section(scores: pd.DataFrame, preset: str, seed: int, unit: str) 
             low = high = np.nan
         entries.append((estimate, method, low, high, len(mine)))
     entries.sort(key=lambda e: -e[0])
-    rows = [[str(i + 1), f"`{m}`", fmt(e, 3), ci_text(lo, hi), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
+    rows = [[str(i + 1), f"`{m}`", fmt(e, 3), ci_text(lo, hi, unit=f"{unit}s"), str(n)] for i, (e, m, lo, hi, n) in enumerate(entries)]
     text = f"### Aggregate across tasks ({', '.join(tasks)})\n\n"
     header = ["rank", "method", SCORE_NAME[unit], "95% CI", f"{unit}s (all tasks)"]
     text += markdown_table(header, rows, "rlrrr") if rows else "No method has scores on every task.\n"

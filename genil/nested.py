@@ -87,10 +87,10 @@ def tost_p(diffs: ArrayLike, margin: float) -> Array:
 def wilcoxon_p(diffs: ArrayLike) -> float:
     """Wilcoxon signed-rank p (two-sided) of one sample of per-demonstrator differences, shape ``(n,)``.
 
-    NaN when there are no non-zero differences (scipy's exact method for small n).
+    NaN with fewer than 2 differences or none non-zero (scipy's exact method for small n).
     """
     d = np.asarray(diffs, dtype=np.float64)
-    if not np.any(d != 0.0):
+    if d.size < 2 or not np.any(d != 0.0):
         return float("nan")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "sample size too small for normal approximation": exact is used

@@ -47,7 +47,7 @@ def primary_table(result: pd.DataFrame, a: str, b: str, *, first: Sequence[str] 
         rows.append([*(f"`{r[c]}`" for c in first), f"`{r['task']}`", str(int(r["n_demonstrators"])),
                      pair(r["seeds_a"], r["seeds_b"]), pair(fmt(r["icc_a"]), fmt(r["icc_b"])),
                      pair(fmt(r["n_eff_a"], 1), fmt(r["n_eff_b"], 1)), fmt(r["mean_a"], 3), fmt(r["mean_b"], 3),
-                     fmt(r["mean_diff"], 3), ci_text(r["diff_ci_low"], r["diff_ci_high"]),
+                     fmt(r["mean_diff"], 3), ci_text(r["diff_ci_low"], r["diff_ci_high"], unit="demonstrators"),
                      p_text(r["p"]), p_text(r["wilcoxon_p"]), p_text(r["p_holm"]), fmt(r["dz"]), r["verdict"]])
     return markdown_table(header, rows, "l" * (len(first) + 1) + "r" * 12 + "l")
 

@@ -88,15 +88,16 @@ def planned_sd(units: pd.DataFrame, a: str, b: str, sd_diff: float, seeds: int |
 
 
 def plan_rows(units: pd.DataFrame, *, a: str, b: str, power: float = 0.8, alpha: float = 0.05,
-              seeds: int | None = None) -> tuple[pd.DataFrame, int]:
+              seeds: int | None = None, tasks: Sequence[str] | None = None) -> tuple[pd.DataFrame, int]:
     """Per task: the pilot's paired effect and the demonstrators needed; returns the rows and ``m``.
 
     ``units``: one row per (task, method, demonstrator, seed) run, as for
-    :func:`genil.paired.compare_paired`. ``m`` counts the tasks with a pilot
+    :func:`genil.paired.compare_paired`; ``tasks`` orders the rows (default:
+    first seen). ``m`` counts the tasks with a pilot
     effect (at least 2 common demonstrators); the level is ``alpha / m``.
     """
     rows = []
-    for task in dict.fromkeys(units["task"]):
+    for task in tasks if tasks is not None else dict.fromkeys(units["task"]):
         mine = units[(units["task"] == task) & units["method"].isin([a, b])]
         means = demonstrator_means(mine).pivot(index="demonstrator", columns="method", values="value").dropna()
         mine = mine[mine["demonstrator"].isin(means.index)]

@@ -200,9 +200,9 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]], align: 
     return "\n".join("| " + " | ".join(cells) + " |" for cells in lines) + "\n"
 
 
-def ci_text(low: float, high: float, digits: int = 3) -> str:
-    """``[low, high]`` for a table; an interval that could not be computed says why."""
-    return f"[{fmt(low, digits)}, {fmt(high, digits)}]" if np.isfinite(low) else f"{MISSING} (< 2 runs)"
+def ci_text(low: float, high: float, digits: int = 3, unit: str = "runs") -> str:
+    """``[low, high]`` for a table; an interval that could not be computed says why (fewer than 2 ``unit``)."""
+    return f"[{fmt(low, digits)}, {fmt(high, digits)}]" if np.isfinite(low) else f"{MISSING} (< 2 {unit})"
 
 
 def natural_key(text: str) -> list[str | int]:

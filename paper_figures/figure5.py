@@ -9,10 +9,12 @@ One figure per task, two panels over env steps, one line per method:
   without an extrapolation stage are left out of this panel). The ``oracle``
   trains on the true reward and has no learned return.
 
-Each unit (a seed, with its demonstrator where the table has one) is first
+Each run (a seed, with its demonstrator where the table has one) is first
 averaged over its PPO models and over the episodes that ended in each PPO
-update (an update where none ended keeps the unit's last value); lines are
-the mean over units with a 95% bootstrap CI (seeded). The right panel's
+update (an update where none ended keeps the run's last value), then the runs
+of each demonstrator are averaged; lines are the mean over demonstrators with
+a 95% Student-t interval over them (the demonstrator is the independent unit;
+:func:`genil.nested.t_interval`). The right panel's
 axis is linear on [-1, 1] and logarithmic beyond, so an untrained reward's
 far-off values do not flatten the others. Reward hacking shows as learned
 return up while true return goes down.
@@ -30,11 +32,23 @@ from matplotlib.ticker import FuncFormatter
 
 from genil.curves import CURVE_COLUMNS, CURVES_FILE, IDENTITY
 from genil.errors import DataError
+from genil.nested import t_interval
 from genil.reports import order_methods, order_tasks, select, unit_columns
 from genil.results import POINT_COLUMNS, POINTS_FILE, read_table, table_path
 from paper_figures import style
 
-BOOTSTRAP_SEED = 0
+
+
+def demonstrator_interval(values: pd.Series) -> tuple[float, float]:
+    """seaborn ``errorbar``: the 95% t-interval over one update's demonstrator means, shape ``(n,)``."""
+    _, low, high = t_interval(values.to_numpy(dtype="float64"))
+    return float(low), float(high)
+
+
+def per_demonstrator(data: pd.DataFrame) -> pd.DataFrame:
+    """:func:`per_update` rows averaged over each demonstrator's runs (one row per task, method, demonstrator, update)."""
+    keys = ["task", "method", *[c for c in ("demonstrator",) if c in data.columns], "update", "env_step"]
+    return data.groupby(keys, as_index=False)[["true_return", "learned_norm"]].mean()
 
 
 def load_curves(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
@@ -83,7 +97,7 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
     curves = load_curves(results_dir, preset, tasks=tasks, methods=methods)
     points_path = table_path(results_dir, preset, POINTS_FILE)
     points = read_table(points_path, POINT_COLUMNS) if points_path.is_file() else None
-    data = per_update(curves, points)
+    data = per_demonstrator(per_update(curves, points))
     style.apply()
     paths: list[Path] = []
     for task in order_tasks(data["task"]):
@@ -91,7 +105,7 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
         order = order_methods(mine["method"])
         palette = dict(zip(order, style.PALETTE, strict=False))
         fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), sharex=True)
-        line = dict(x="env_step", hue="method", hue_order=order, palette=palette, errorbar=("ci", 95), seed=BOOTSTRAP_SEED)
+        line = dict(x="env_step", hue="method", hue_order=order, palette=palette, errorbar=demonstrator_interval)
         sns.lineplot(mine, y="true_return", ax=left, **line)
         learned = mine.dropna(subset=["learned_norm"])
         if not learned.empty:
@@ -108,7 +122,7 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
             handles, labels = left.get_legend_handles_labels()
             left.legend(handles, [style.method_label(m) for m in labels], fontsize=7)
         units = mine[unit_columns(mine)].drop_duplicates()
-        fig.suptitle(f"Figure 5: {style.task_label(task)} PPO training curves (preset {preset}; mean ± 95% CI over "
-                     f"{len(units)} unit(s))", fontsize=10)
+        fig.suptitle(f"Figure 5: {style.task_label(task)} PPO training curves (preset {preset}; mean ± 95% t-interval "
+                     f"over {len(units)} demonstrator(s))", fontsize=10)
         paths += style.save(fig, Path(out_dir) / f"figure5_{task}_{preset}")
     return paths

@@ -65,7 +65,7 @@ def test_leaderboard_shows_calibration_apart_and_never_ranks_it(calibrated_resul
     text = write_leaderboard(calibrated_results, "small")
     section = text.split("### halfcheetah", 1)[1]
     ranked, calibration = markdown_tables(section)[:2]
-    assert ranked[0][:5] == ["rank", "method", "IQM score", "95% CI", "IQM calibrated"]
+    assert ranked[0][:5] == ["rank", "method", "mean score", "95% CI", "IQM calibrated"]
     assert [r[:2] for r in ranked[1:]] == [["1", "`genil`"], ["2", "`trex`"]]
     assert [r[4] for r in ranked[1:]] == ["0.500", "0.100"]
     assert "Calibration (reference policies" in section
@@ -91,7 +91,7 @@ def test_table1_puts_calibration_in_its_own_block_with_both_normalisations(calib
     assert [c for c in measured[0] if c.endswith("Avg")] == ["GenIL Avg", "T-REX Avg"]
     assert measured[1][1] == "**500.0**", "the best method is bold; the oracle is not a competitor"
     assert [c for c in calibration[0] if c.endswith("Avg")] == ["Oracle Avg", "Random reward Avg"]
-    assert calibration[1][1:4] == ["1000.0", "1.10", "6"]
+    assert calibration[1][1:4] == ["1000.0", "—", "1"], "one demonstrator: a mean, no spread, n = 1"
     assert normalised[0] == ["Task", "GenIL score", "GenIL calibrated", "T-REX score", "T-REX calibrated"]
     assert normalised[1] == ["HalfCheetah", "1.00", "0.50", "0.20", "0.10"]
     assert "oracle" not in (out / "table1_small.tex").read_text().lower()

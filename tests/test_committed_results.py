@@ -1,8 +1,9 @@
 """The committed reference results (``results/small``) and their views are consistent.
 
-Every committed view (leaderboard, GenIL-vs-T-REX reports, Table 1) must be
-what the documented command regenerates from the committed tidy tables, byte
-for byte, and the README's Results table must quote Table 1.
+Every committed view (leaderboard, GenIL-vs-T-REX reports, the pre-specified
+plan's report, Table 1) must be what the documented command regenerates from
+the committed tidy tables, byte for byte, and the README's Results section
+must quote Table 1 and the planner's output.
 """
 
 import re
@@ -12,6 +13,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from genil.analysis_plan import load_plan
 from genil.cli import main as genil_main
 from genil.demonstrators import room_ratio
 from paper_figures.__main__ import main as figures_main
@@ -45,6 +47,7 @@ def regenerated(tmp_path_factory):
         for b, metric in COMPARISONS:
             assert genil_main(["compare", "--a", "genil", "--b", b, "--metric", metric, "--preset", PRESET,
                                "--quiet"]) == 0
+        assert genil_main(["compare", "--plan", "--preset", PRESET, "--quiet"]) == 0
         assert figures_main(["table1", "--preset", PRESET, "--out", "figures"]) == 0
     return work
 
@@ -52,6 +55,8 @@ def regenerated(tmp_path_factory):
 @pytest.mark.parametrize("regenerated_path, committed_path", [
     ("results/LEADERBOARD.md", "results/LEADERBOARD.md"),
     *[(_comparison_file(b, m), _comparison_file(b, m)) for b, m in COMPARISONS],
+    ("results/small/analysis_pilot.md", "results/small/analysis_pilot.md"),
+    ("results/small/analysis_pilot.csv", "results/small/analysis_pilot.csv"),
     ("figures/table1_small.md", "paper_figures/small/table1_small.md"),
 ])
 def test_committed_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
@@ -76,6 +81,29 @@ def test_readme_results_table_quotes_table1(regenerated):
         row = re.search(rf"^\| {task} \|(.*)$", readme, re.M).group(1).split("|")
         quoted = [tuple(cell.replace("*", "").strip().split(" ± ")) for cell in row[:4]]
         assert quoted == avg_std, f"README Results row {task} does not match Table 1"
+
+
+PLANNED = [("trex", "spearman"), ("trex", "normalized_score")]
+"""The README's planner tables: GenIL against T-REX, one seed per demonstrator (the confirmatory design)."""
+
+
+@pytest.mark.parametrize("b, metric", PLANNED)
+def test_readme_quotes_the_planner(b, metric, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    argv = ["plan", "--preset", PRESET, "--a", "genil", "--b", b, "--metric", metric, "--seeds-per-demonstrator", "1"]
+    assert genil_main(argv) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| `")]
+    readme = (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
+    assert rows and all(row in readme for row in rows), f"README's planner table for {b} / {metric} is stale"
+
+
+def test_the_confirmatory_plan_is_separate_from_the_pilot():
+    pilot = load_plan(ROOT / "results" / PRESET / "analysis.toml")
+    confirmatory = load_plan(ROOT / "results" / PRESET / "analysis_confirmatory.toml")
+    runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
+    assert set(pilot.demonstrators) == set(runs.loc[runs["task"].isin(pilot.tasks), "demonstrator"])
+    assert confirmatory.demonstrators == tuple(range(5, 25)) and not set(confirmatory.demonstrators) & set(runs["demonstrator"])
+    assert (confirmatory.comparisons, confirmatory.margins, confirmatory.alpha) == (pilot.comparisons, pilot.margins, pilot.alpha)
 
 
 MUJOCO = ("halfcheetah", "hopper")

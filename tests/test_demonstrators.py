@@ -142,7 +142,8 @@ def test_views_count_demonstrator_seed_units(synthetic_results):
     expected = scores[(scores.task == "breakout") & (scores.method == "genil")].groupby(["demonstrator", "seed"])[
         "value"].mean().groupby("demonstrator").mean()
     np.testing.assert_allclose(mine.set_index("demonstrator")["value"].sort_index(), expected.sort_index())
-    assert "**unit**: one (demonstrator, seed) run" in write_leaderboard(synthetic_results, "small")
+    assert "**unit**: one demonstrator" in write_leaderboard(synthetic_results, "small")
+    assert "**unit**: one (demonstrator, seed) run" in write_leaderboard(synthetic_results, "small", unit="run")
     assert "unit: one demonstrator" in write_comparison(synthetic_results, "small", "genil", "trex", unit="demonstrator")
     with pytest.raises(GenilError, match="unknown unit"):
         unit_means(scores, "seed")

@@ -12,8 +12,9 @@ from genil.leaderboard import write_leaderboard
 from genil.reports import comparison_paths, fmt, write_comparison
 from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
 
-BOARD_HEADER = ["rank", "method", "IQM score", "95% CI", "IQM calibrated", "n units", "demonstrators", "mean return",
-                "Spearman", "Kendall", "partial Spearman (length)", "Spearman above good", "above good ranked above"]
+BOARD_HEADER = ["rank", "method", "mean score", "95% CI", "IQM calibrated", "demonstrators × seeds", "ICC", "effective n",
+                "demonstrators", "mean return", "Spearman", "Kendall", "partial Spearman (length)", "Spearman above good",
+                "above good ranked above"]
 
 
 def section(text: str, heading: str) -> str:
@@ -38,7 +39,7 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
     scores = [float(r[2]) for r in table[1:]]
     assert scores == sorted(scores, reverse=True)
     by_method = {r[1]: r for r in table[1:]}
-    assert by_method["`bc`"][8:] == ["—"] * 5 and by_method["`bc`"][5] == "2"
+    assert by_method["`bc`"][10:] == ["—"] * 5 and by_method["`bc`"][5] == "2 × 1"
     extrapolation = runs[(runs["stage"] == "extrapolation") & (runs["variant"] == "default")]
     for column, name in (("spearman_above_good", "Spearman above good"),
                          ("frac_above_good_ranked_above", "above good ranked above")):
@@ -47,14 +48,15 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
             values = extrapolation[(extrapolation["method"] == method) & (extrapolation["metric"] == column)]["value"]
             assert len(values) == 2  # one per (demonstrator, seed) unit
             assert by_method[f"`{method}`"][cell] == fmt(values.mean())  # NaN seeds skipped; all NaN: —
-    # two (demonstrator, seed) units, not units x PPO models; seeds 0 and 1 learn from demonstrators 0 and 1
-    assert by_method["`genil`"][5] == "2" and by_method["`genil`"][6] == "0, 1"
+    # two demonstrators of one (demonstrator, seed) run each, not runs x PPO models; seeds 0 and 1 learn from
+    # demonstrators 0 and 1, so there is no within-demonstrator variance (no ICC) and the effective n is 2
+    assert by_method["`genil`"][5:9] == ["2 × 1", "—", "2.0", "0, 1"]
     assert all(r[4] == "—" for r in table[1:]), "no calibration rows in these runs"
     for row in table[1:]:
         low, high = (float(x) for x in row[3].strip("[]").split(","))
         assert low <= float(row[2]) <= high
     aggregate = markdown_tables(section(text, "Aggregate across tasks"))[0]
-    assert len(aggregate) == 5 and aggregate[0] == ["rank", "method", "IQM score", "95% CI", "units (all tasks)"]
+    assert len(aggregate) == 5 and aggregate[0] == ["rank", "method", "mean score", "95% CI", "demonstrators (all tasks)"]
 
 
 def test_leaderboard_is_seeded(synthetic_results) -> None:
@@ -86,20 +88,24 @@ def test_comparison_on_smoke_runs(smoke_results, markdown_tables) -> None:
     assert md_path.name == "compare_genil_vs_trex.md"
     table = markdown_tables(md_path.read_text())[0]
     assert len(table[0]) == 14 and [r[0] for r in table[1:]] == ["`halfcheetah`", "`aggregate`"]
-    assert all(r[1] == r[2] == "2" for r in table[1:])  # two seeds each: the unit is the seed
-    assert all(r[-1].startswith("not enough units") for r in table[1:])
+    assert table[1][1:3] == ["2", "1 / 1"]  # two demonstrators, one seed each: the unit is the demonstrator
+    assert all(r[-1] == "estimates only (2 demonstrators; a verdict needs ≥ 5)" for r in table[1:])
     frame = pd.read_csv(csv_path)
     assert list(frame["task"]) == ["halfcheetah", "aggregate"]
-    assert {"preset", "metric", "mean_diff", "diff_ci_low", "welch_p", "mannwhitney_p", "p_holm", "cohens_d",
-            "cliffs_delta", "prob_improvement", "verdict", "bootstrap_seed"} <= set(frame.columns)
+    assert {"preset", "metric", "n_demonstrators", "seeds_a", "icc_a", "n_eff_a", "mean_diff", "diff_ci_low", "p",
+            "wilcoxon_p", "p_holm", "dz", "tost_p", "mixed_diff", "mixed_note", "verdict"} <= set(frame.columns)
 
 
 def test_comparison_verdict_with_enough_seeds(synthetic_results, markdown_tables) -> None:
-    text = write_comparison(synthetic_results, "small", "genil", "trex", seed=1)
+    """Six seeds on three demonstrators: a seed-level verdict (--unit run), estimates only by demonstrator."""
+    text = write_comparison(synthetic_results, "small", "genil", "trex", seed=1, unit="run")
     rows = markdown_tables(text)[0][1:]
     assert [r[0] for r in rows] == ["`halfcheetah`", "`breakout`", "`aggregate`"]
     assert all(r[-1].startswith("genil better than trex") for r in rows)
-    assert write_comparison(synthetic_results, "small", "genil", "trex", seed=1) == text
+    assert write_comparison(synthetic_results, "small", "genil", "trex", seed=1, unit="run") == text
+    by_demonstrator = markdown_tables(write_comparison(synthetic_results, "small", "genil", "trex"))[0][1:]
+    assert [r[-1] for r in by_demonstrator[:2]] == ["estimates only (3 demonstrators; a verdict needs ≥ 5)"] * 2
+    assert by_demonstrator[2][-1].startswith("genil better than trex")  # 6 (task, demonstrator) pairs across tasks
     other = comparison_paths(synthetic_results, "small", "genil", "trex", "return_mean")[0]
     write_comparison(synthetic_results, "small", "genil", "trex", metric="return_mean")
     assert other.name == "compare_genil_vs_trex_return_mean.md" and other.is_file()
@@ -129,7 +135,7 @@ def test_comparison_leaves_out_undefined_values_and_says_so(synthetic_results, t
     text = write_comparison(tmp_path, "small", "genil", "trex", metric="spearman_above_good")
     assert "- left out as undefined (NaN): halfcheetah/genil seed 2\n" in text
     rows = {r[0]: r for r in markdown_tables(text)[0][1:]}
-    assert rows["`halfcheetah`"][1:3] == ["5", "6"] and rows["`breakout`"][1:3] == ["6", "6"]
+    assert rows["`halfcheetah`"][1:3] == ["3", "1–2 / 2"] and rows["`breakout`"][1:3] == ["3", "2 / 2"]
     assert "left out" not in write_comparison(tmp_path, "small", "genil", "trex", metric="spearman")
 
 
@@ -143,8 +149,9 @@ def test_compare_on_a_beyond_demo_metric_from_the_command_line(smoke_results, ma
     assert text.startswith("# `genil` vs `trex` on `spearman_above_good` (preset `smoke`)")
     runs = pd.read_parquet(results / "smoke" / "runs.parquet")
     values = runs[(runs["metric"] == "spearman_above_good") & (runs["variant"] == "default")]
-    defined = values[np.isfinite(values["value"])].groupby("method").size()
+    defined = values[np.isfinite(values["value"])]
+    means = defined.pivot_table(index="demonstrator", columns="method", values="value", aggfunc="mean").dropna()
     row = markdown_tables(text)[0][1]
-    assert row[0] == "`halfcheetah`" and row[1:3] == [str(defined["genil"]), str(defined["trex"])]
-    assert row[3] == fmt(values.loc[values["method"] == "genil", "value"].mean(), 3)  # mean over defined seeds
+    assert row[0] == "`halfcheetah`" and row[1] == str(len(means))  # demonstrators where both are defined
+    assert row[5] == fmt(means["genil"].mean(), 3)  # mean over those demonstrators' defined seeds
     assert set(pd.read_csv(csv_path)["metric"]) == {"spearman_above_good"}
