@@ -38,7 +38,6 @@ from genil.results import POINT_COLUMNS, POINTS_FILE, read_table, table_path
 from paper_figures import style
 
 
-
 def demonstrator_interval(values: pd.Series) -> tuple[float, float]:
     """seaborn ``errorbar``: the 95% t-interval over one update's demonstrator means, shape ``(n,)``."""
     _, low, high = t_interval(values.to_numpy(dtype="float64"))
