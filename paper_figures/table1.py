@@ -204,7 +204,7 @@ def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str]
         f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}`.",
         "",
         markdown(cells, task_list, method_list, with_n=True),
-        *([f"Not counted (no finite value): {'; '.join(missing)}.", ""] if missing else []),
+        *([f"Not counted in n (no finite value): {'; '.join(missing)}.", ""] if missing else []),
         "## Units per cell",
         "",
         nesting_block(rows, task_list, method_list),

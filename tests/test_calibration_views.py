@@ -87,7 +87,7 @@ def test_table1_puts_calibration_in_its_own_block_with_both_normalisations(calib
     out = tmp_path / "figures"
     assert figures_main(["table1", "--preset", "small", "--results-dir", str(calibrated_results), "--out", str(out)]) == 0
     text = (out / "table1_small.md").read_text()
-    measured, calibration, normalised = markdown_tables(text.split("## Published numbers")[0])
+    measured, _, calibration, normalised = markdown_tables(text.split("## Published numbers")[0])
     assert [c for c in measured[0] if c.endswith("Avg")] == ["GenIL Avg", "T-REX Avg"]
     assert measured[1][1] == "**500.0**", "the best method is bold; the oracle is not a competitor"
     assert [c for c in calibration[0] if c.endswith("Avg")] == ["Oracle Avg", "Random reward Avg"]

@@ -62,13 +62,14 @@ def test_all_writes_every_output(figures) -> None:
 
 def test_table1_markdown(figures, markdown_tables) -> None:
     text = (figures / "table1_smoke.md").read_text()
-    measured, normalised, published = markdown_tables(text)  # no calibration rows in these runs: no calibration table
+    measured, nesting, normalised, published = markdown_tables(text)  # no calibration rows here: no calibration table
     assert "No calibration rows in this table" in text
     assert normalised[0][:3] == ["Task", "GenIL score", "GenIL calibrated"] and normalised[1][2] == "—"
     assert measured[0] == ["Task"] + [f"{m} {c}" for m in ("GenIL", "T-REX", "D-REX", "BC") for c in ("Avg", "Std", "n")]
     assert [r[0] for r in measured[1:]] == ["HalfCheetah"]
     row = measured[1]
-    assert [row[3], row[6], row[9], row[12]] == ["4", "4", "4", "2"]  # 2 seeds × 2 models; BC one policy per seed
+    assert [row[3], row[6], row[9], row[12]] == ["2", "2", "2", "2"]  # n = demonstrators (seeds 0, 1 on 0, 1)
+    assert nesting[1][1:4] == ["2 × 1", "—", "2.0"]  # one seed per demonstrator: no ICC, effective n 2
     averages = [row[i] for i in (1, 4, 7, 10)]
     assert sum(a.startswith("**") for a in averages) >= 1
     best = max(float(a.strip("*")) for a in averages)

@@ -60,8 +60,12 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
 
 
 def test_leaderboard_is_seeded(synthetic_results) -> None:
-    assert write_leaderboard(synthetic_results, "small", seed=3) == write_leaderboard(synthetic_results, "small", seed=3)
-    assert write_leaderboard(synthetic_results, "small", seed=3) != write_leaderboard(synthetic_results, "small", seed=4)
+    """Seed-level bootstraps follow --bootstrap-seed; the t-intervals over demonstrators need no seed."""
+    def board(seed: int, unit: str) -> str:
+        return write_leaderboard(synthetic_results, "small", seed=seed, unit=unit)
+
+    assert board(3, "run") == board(3, "run") and board(3, "run") != board(4, "run")
+    assert board(3, "demonstrator") == board(4, "demonstrator")
 
 
 def test_leaderboard_ranks_and_aggregates_tasks(synthetic_results, markdown_tables) -> None:
