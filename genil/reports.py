@@ -7,20 +7,21 @@ preset's own config) is ranked; ablation variants are listed, not mixed in.
 
 Statistical units:
 
-* A *unit* is one (demonstrator, seed) run: one reward-learning run on one
+* A *run* is one (demonstrator, seed) run: one reward-learning run on one
   demonstrator's demos; its score is the mean over its PPO models, because
-  models trained on one learned reward are not independent: resampling them
-  as if they were would make the intervals too narrow. With
-  ``unit="demonstrator"`` the runs of each demonstrator are averaged first and
-  the demonstrator is the unit (seeds on one demonstrator share its demos, so
-  this is the stricter view when seeds per demonstrator are many). Every
-  report names its unit in its header; ``n`` counts units.
+  models trained on one learned reward are not independent. Seeds on one
+  demonstrator share its demos, so the *unit* of every view is the
+  demonstrator (``unit="demonstrator"``, the default): its runs are averaged
+  first. ``unit="run"`` treats every run as independent (the seed-level
+  analysis), and the views say so. Every report names its unit in its header.
 * **Calibration.** The ``oracle`` and ``random_reward`` rows
-  (:data:`genil.registry.CALIBRATION`) give each unit a second normalisation
+  (:data:`genil.registry.CALIBRATION`) give each run a second normalisation
   ``(R - R_random) / (R_oracle - R_random)`` (:func:`calibrated_scores`).
-* **Comparison** (:func:`write_comparison`): per task and aggregate, see
-  :func:`genil.significance.compare_by_task`; each row's bootstrap is seeded
-  from ``(seed, task)``. The leaderboard is :mod:`genil.leaderboard`.
+* **Comparison** (:func:`write_comparison`): per task and aggregate, paired
+  over demonstrators (:func:`genil.paired.compare_paired`), or at seed level
+  (:func:`genil.significance.compare_by_task`, each row's bootstrap seeded
+  from ``(seed, task)``). The leaderboard is :mod:`genil.leaderboard`; the
+  pre-specified analysis is :mod:`genil.analysis_plan`.
 """
 
 from __future__ import annotations
