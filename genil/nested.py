@@ -160,7 +160,8 @@ def mixed_effects_difference(values: ArrayLike, is_a: ArrayLike, groups: ArrayLi
 
     All arrays ``(n_units,)``; ``is_a`` is 1 for method A's units, 0 for B's.
     Returns ``estimate`` (A - B), ``low``, ``high``, ``p`` (Wald) and ``note``:
-    ``"converged"``, or why there is no estimate (then the numbers are NaN).
+    ``"converged"``, or why there is no estimate (then the numbers are NaN):
+    not fitted, on the boundary of the parameter space, or not converged.
     """
     import statsmodels.formula.api as smf
     from statsmodels.tools.sm_exceptions import ConvergenceWarning
@@ -177,9 +178,11 @@ def mixed_effects_difference(values: ArrayLike, is_a: ArrayLike, groups: ArrayLi
             fit = smf.mixedlm("value ~ is_a", frame, groups=frame["group"]).fit(reml=True)
         except (np.linalg.LinAlgError, ValueError) as error:
             return {**failed, "note": f"did not converge ({type(error).__name__})"}
-    trouble = [w for w in caught if issubclass(w.category, ConvergenceWarning)]
+    trouble = [str(w.message) for w in caught if issubclass(w.category, ConvergenceWarning)]
+    if any("boundary" in message for message in trouble):
+        return {**failed, "note": "no estimate: the fit is on the boundary (a demonstrator variance of 0)"}
     if not fit.converged or trouble or not np.isfinite(fit.bse["is_a"]):
-        reason = str(trouble[0].message).split(";")[0].split(".")[0] if trouble else "no finite standard error"
+        reason = trouble[0].split(";")[0].split(".")[0] if trouble else "no finite standard error"
         return {**failed, "note": f"did not converge ({reason})"}
     low, high = fit.conf_int(alpha=1.0 - confidence).loc["is_a"]
     return {"estimate": float(fit.params["is_a"]), "low": float(low), "high": float(high),
