@@ -54,10 +54,22 @@ def dz_interval(dz: float, n: int, confidence: float = 0.95) -> tuple[float, flo
     if not np.isfinite(dz) or n < 2:
         return (float("nan"), float("nan"))
     t, df, tail = dz * np.sqrt(n), n - 1, (1.0 - confidence) / 2.0
-    reach = 10.0 + 3.0 * abs(t)
-    low = optimize.brentq(lambda nc: sps.nct.sf(t, df, nc) - tail, t - reach, t + reach)
-    high = optimize.brentq(lambda nc: sps.nct.cdf(t, df, nc) - tail, t - reach, t + reach)
-    return (float(low / np.sqrt(n)), float(high / np.sqrt(n)))
+
+    def tail_gap(nc: float, side: int) -> float:
+        """P(T >= t | nc) (side +1, rises with nc) or P(T <= t | nc) (side -1, falls), minus ``tail``.
+
+        Far from ``t`` scipy's noncentral t can return NaN where the probability is ~0: the limit is used."""
+        p = sps.nct.sf(t, df, nc) if side > 0 else sps.nct.cdf(t, df, nc)
+        return float(p) - tail if np.isfinite(p) else -tail
+
+    bounds = []
+    for side in (1, -1):
+        reach = 1.0
+        while tail_gap(t - side * reach, side) > 0.0:  # walk away from t until the tail probability drops below
+            reach *= 2.0
+        ends = sorted((t, t - side * reach))
+        bounds.append(optimize.brentq(tail_gap, *ends, args=(side,)))
+    return (float(bounds[0] / np.sqrt(n)), float(bounds[1] / np.sqrt(n)))
 
 
 def _within_variance(units: pd.DataFrame) -> float:

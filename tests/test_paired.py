@@ -160,9 +160,11 @@ def test_planner_power_counts_and_effect_interval():
     n = demonstrators_needed(1.0, 0.8, 0.025)
     assert paired_power(1.0, n, 0.025) >= 0.8 > paired_power(1.0, n - 1, 0.025)
     assert demonstrators_needed(0.0, 0.8, 0.05) is None
-    low, high = dz_interval(0.9, 6)
-    t = 0.9 * np.sqrt(6)
-    assert sps.nct.sf(t, 5, low * np.sqrt(6)) == pytest.approx(0.025) and low < 0.9 < high
+    for dz, n in ((0.9, 6), (1.92, 5), (-2.5, 5), (5.0, 3)):  # large effects: scipy's nct gives NaN far out
+        low, high = dz_interval(dz, n)
+        t = dz * np.sqrt(n)
+        assert sps.nct.sf(t, n - 1, low * np.sqrt(n)) == pytest.approx(0.025) and low < dz < high
+        assert sps.nct.cdf(t, n - 1, high * np.sqrt(n)) == pytest.approx(0.025)
 
 
 def test_plan_command_prints_a_row_per_task(nested_results, capsys, markdown_tables):
