@@ -44,7 +44,7 @@ def _view(parser: argparse.ArgumentParser) -> None:
 
 
 def _unit(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--unit", choices=("demonstrator", "run"), default="demonstrator",
+    parser.add_argument("--unit", choices=("demonstrator", "run"), default=None,
                         help="statistical unit: one demonstrator (its seeds averaged first; the default), or one "
                              "(demonstrator, seed) run, treating seeds as independent (the old seed-level analysis)")
 
@@ -159,7 +159,7 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
     from genil.leaderboard import write_leaderboard
 
     _check_bootstrap_seed(args.bootstrap_seed)
-    print(write_leaderboard(args.results_dir, args.preset, seed=args.bootstrap_seed, unit=args.unit))
+    print(write_leaderboard(args.results_dir, args.preset, seed=args.bootstrap_seed, unit=args.unit or "demonstrator"))
     return 0
 
 
@@ -170,13 +170,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.plan is not None:
         from genil.analysis_plan import default_plan_path, load_plan, write_plan_report
 
+        chosen = [f"--{name}" for name in ("a", "b", "metric", "unit") if getattr(args, name) is not None]
+        if chosen:
+            raise GenilError(f"compare --plan runs the plan's own comparisons, metrics and unit; drop {' '.join(chosen)} "
+                             "(or leave out --plan for an exploratory comparison)")
         plan = load_plan(args.plan or default_plan_path(args.results_dir, args.preset))
         print(write_plan_report(plan, args.results_dir))
         return 0
     if args.a is None or args.b is None:
         raise GenilError("compare needs --a and --b (or --plan [PATH] to run the pre-specified analysis)")
-    print(write_comparison(args.results_dir, args.preset, args.a, args.b, metric=args.metric, seed=args.bootstrap_seed,
-                           unit=args.unit))
+    print(write_comparison(args.results_dir, args.preset, args.a, args.b, metric=args.metric or "normalized_score",
+                           seed=args.bootstrap_seed, unit=args.unit or "demonstrator"))
     return 0
 
 
@@ -285,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     # Free names (not the registry's): the table says which methods it has, and the error lists them.
     compare.add_argument("--a", default=None)
     compare.add_argument("--b", default=None)
-    compare.add_argument("--metric", default="normalized_score")
+    compare.add_argument("--metric", default=None, help="the metric compared (default: normalized_score)")
     compare.add_argument("--bootstrap-seed", type=int, default=0, help="seeds the bootstraps of --unit run")
     compare.add_argument("--plan", nargs="?", const="", default=None, type=lambda text: Path(text) if text else "",
                          metavar="PATH", help="run the pre-specified analysis in PATH (default: "

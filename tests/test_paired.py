@@ -149,6 +149,10 @@ def test_the_plan_runs_exactly_as_written(nested_results, tmp_path, markdown_tab
     assert frame["p_holm"].max() <= 1 and frame["p_holm"].min() >= frame["p"].min() * 4 * (1 - 1e-12)
     path.write_text(PLAN.format(demonstrators="6-9", family="tasks"))
     assert main(["compare", "--plan", str(path), "--preset", "small", "--results-dir", str(nested_results)]) == 2
+    before = (nested_results / "small" / "analysis_test.csv").read_bytes()
+    for extra in (["--a", "genil"], ["--metric", "spearman"], ["--unit", "run"]):  # the plan decides these
+        assert main(["compare", "--plan", str(path), *extra, "--results-dir", str(nested_results)]) == 2
+    assert (nested_results / "small" / "analysis_test.csv").read_bytes() == before
     assert parse_demonstrators("0, 2, 5-7", "x") == (0, 2, 5, 6, 7)
     with pytest.raises(GenilError, match="family must be one of"):
         path.write_text(PLAN.format(demonstrators="0-5", family="everything"))
