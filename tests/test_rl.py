@@ -237,7 +237,10 @@ def test_the_reward_fn_given_to_ppo_is_the_ensemble_mean(ensemble_size):
     states = np.random.default_rng(0).normal(size=(6, 17)).astype(np.float32)
     members = np.stack([model.members[k](torch.as_tensor(states)).detach().numpy() for k in range(ensemble_size)])
     np.testing.assert_allclose(model.per_step_rewards(states), members.mean(axis=0), rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(model.member_rewards(states, chunk_size=4), members)
+    # Chunks of 4 and 2 states against one batch of 6: BLAS may pick another float32 kernel per batch shape
+    # (seen: 1.5e-10 apart on AMD EPYC), so equal to float32 round-off, not bit for bit.
+    np.testing.assert_allclose(model.member_rewards(states, chunk_size=4), members, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(model.member_rewards(states), members)  # one batch of 6, as above: same kernel
     wrapped = LearnedRewardVecEnv(get_task("halfcheetah").make_vec_env(1, seed=0), model.member_rewards, scaling="none")
     wrapped.reset()
     wrapped.step(np.zeros((1, 6), dtype=np.float32))
