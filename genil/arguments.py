@@ -17,6 +17,7 @@ import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from genil.devices import DEVICE_VARIABLE, DEVICES
 from genil.errors import GenilError, unknown_name
 from genil.registry import PRESETS, REGISTRY
 
@@ -80,6 +81,12 @@ def add_torch_threads(parser: argparse.ArgumentParser) -> None:
 
 def add_quiet(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def add_device(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default=None, type=one_of("device", lambda: DEVICES),
+                        help=f"{' | '.join(DEVICES)}: where torch computes (reward learning, PPO, BC); auto is cuda "
+                             f"where torch sees a GPU (default: ${DEVICE_VARIABLE}, else auto)")
 
 
 def add_run_options(parser: argparse.ArgumentParser, preset: str = "smoke") -> None:

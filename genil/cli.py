@@ -16,6 +16,7 @@ from genil.arguments import (
     DEFAULT_RESULTS,
     Parser,
     add_cache_dir,
+    add_device,
     add_methods,
     add_preset,
     add_quiet,
@@ -32,6 +33,7 @@ __all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"
 
 def _common(parser: argparse.ArgumentParser) -> None:
     add_run_options(parser)
+    add_device(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                         help="override one config field, e.g. --set genetic.crossover_step=5 (repeatable)")
 
@@ -287,6 +289,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         if getattr(args, "cache_dir", "unset") is None:
             args.cache_dir = default_cache()
+        if hasattr(args, "device"):
+            from genil.devices import select_device
+
+            select_device(args.device)  # before any work: `cuda` without a GPU is one error line
         if hasattr(args, "torch_threads"):
             import torch
 

@@ -6,6 +6,8 @@ Atari: the Nature-DQN CNN (SB3's ``NatureCNN`` torso, then a linear head)
 classifying the discrete action (cross-entropy) on masked-free frame stacks,
 as in D-REX. Used by the BC baseline and by D-REX's first step. Needs
 actions, so only methods that are allowed to see them (BC, D-REX) call it.
+The network is made on the CPU (the same initial weights everywhere), trained
+on the selected device (:mod:`genil.devices`) and handed back on the CPU.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from torch import nn
 
 from genil.checks import bounded, check_fields
 from genil.data import Trajectory
+from genil.devices import selected_device
 from genil.seeding import child_seed
 from genil.tasks import Task
 
@@ -100,19 +103,21 @@ def train_bc(demo: Trajectory, task: Task, config: BCConfig, rng: np.random.Gene
         else:
             in_dim = int(np.prod(demo.observations.shape[1:]))
             network = nn.Sequential(*create_mlp(in_dim, n_actions, [config.hidden_size] * config.n_hidden_layers))
-    observations = torch.as_tensor(demo.observations if discrete else demo.observations.astype(np.float32))
-    targets = torch.as_tensor(demo.actions.astype(np.int64) if discrete else demo.actions.astype(np.float32))
+    device = selected_device()
+    network.to(device)
+    observations = torch.as_tensor(demo.observations if discrete else demo.observations.astype(np.float32), device=device)
+    targets = torch.as_tensor(demo.actions.astype(np.int64) if discrete else demo.actions.astype(np.float32), device=device)
     loss_fn: nn.Module = nn.CrossEntropyLoss() if discrete else nn.MSELoss()
     optimiser = torch.optim.Adam(network.parameters(), lr=config.learning_rate)
     for _ in range(config.epochs):
         order = rng.permutation(len(observations))
         for start in range(0, len(order), config.batch_size):
-            batch = torch.as_tensor(order[start : start + config.batch_size])
+            batch = torch.as_tensor(order[start : start + config.batch_size], device=device)
             loss = loss_fn(network(observations[batch]), targets[batch])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-    network.eval()
+    network.eval().cpu()
     if discrete:
         return ClonedPolicy(network, True, n_actions)
     return ClonedPolicy(network, False, n_actions, action_space.low.astype(np.float32), action_space.high.astype(np.float32))

@@ -27,6 +27,7 @@ from pathlib import Path
 from genil.config import DemoConfig, ExperimentConfig, to_dict
 from genil.data import DemoSet, Trajectory
 from genil.demonstrators import room_ratio
+from genil.devices import selected_device
 from genil.errors import DataError
 from genil.progress import Log, Progress
 from genil.rollouts import make_ppo, record_episodes
@@ -84,7 +85,7 @@ def train_demonstrator(task: Task, config: DemoConfig, demonstrator: int, direct
     if config.normalize:
         venv = (VecNormalize.load(str(normalizer_path(directory, start)), venv) if start
                 else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.ppo.gamma))
-    model = (PPO.load(checkpoint_path(directory, start), env=venv, device="cpu") if start
+    model = (PPO.load(checkpoint_path(directory, start), env=venv, device=selected_device()) if start
              else make_ppo(task, venv, config.ppo, seed))
 
     def save(update: int) -> None:
@@ -121,7 +122,7 @@ def record_checkpoint(task: Task, directory: Path, checkpoint: int, n_episodes: 
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    model = PPO.load(checkpoint_path(directory, checkpoint), device="cpu")
+    model = PPO.load(checkpoint_path(directory, checkpoint), device=selected_device())
     venv = task.make_vec_env(1, seed, max_episode_steps=max_episode_steps)
     normalize = lambda obs: obs  # noqa: E731
     if normalizer_path(directory, checkpoint).is_file():

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from genil.provenance import mixed_hardware
 from genil.registry import CALIBRATION
 from genil.reports import (
     BOARD_METRICS,
@@ -135,6 +136,7 @@ def _preset_section(results_dir: Path, preset: str, seed: int, unit: str) -> str
     lines += [
         f"- made from: `{table_path(results_dir, preset)}`",
         f"- {provenance(runs)}; {len(scores)} evaluated policies",
+        *[f"- {warning}" for warning in mixed_hardware(runs)],
     ]
     if variants:
         lines.append(f"- ablation variants in the table, not ranked here: {', '.join(f'`{v}`' for v in variants)}")

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from genil.errors import DataError
+from genil.provenance import mixed_hardware
 from genil.registry import CALIBRATION, PRESETS, REGISTRY
 from genil.results import describe_available, load_runs, table_path
 from genil.significance import AGGREGATE, compare_by_task
@@ -279,6 +280,7 @@ def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: 
         "its means and diff are in SD units and its CI is stratified by task.",
         *([f"- skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []),
         *([f"- {left_out_note}"] if left_out_note else []),
+        *[f"- {warning}" for warning in mixed_hardware(chosen)],
         "",
         markdown_table(header, [line(r) for r in result.itertuples()], "l" + "r" * 12 + "l"),
     ])

@@ -2,10 +2,12 @@
 
 ``results/<preset>/runs.parquet`` (plus a ``runs.csv`` view) has one row per
 (preset, task, method, variant, demonstrator, seed, trial, stage, metric) with
-``value``, ``config_hash`` and ``code_version``. Tables written before the
-demonstrator axis existed have no ``demonstrator`` column; each of their runs
-learned from the one demonstrator of that protocol, seed 0, and reading fills
-that in. ``variant`` is ``"default"`` for the
+``value``, ``config_hash``, ``code_version`` and the hardware that computed it
+(``cpu_model``, ``torch_build``, ``device``: see :mod:`genil.provenance`).
+Tables written before the demonstrator axis existed have no ``demonstrator``
+column; each of their runs learned from the one demonstrator of that protocol,
+seed 0, and reading fills that in. Tables (and rows) from before the hardware
+columns read as ``unrecorded`` there. ``variant`` is ``"default"`` for the
 preset's own config and names the overrides otherwise (ablations).
 ``results/<preset>/extrapolation_points.parquet`` has one row per scored
 trajectory (true and predicted return), the data of Figure 3.
@@ -24,11 +26,12 @@ from pathlib import Path
 import pandas as pd
 
 from genil.errors import DataError
+from genil.provenance import HARDWARE_COLUMNS, UNRECORDED
 from genil.store import atomic_write, locked
 
 RUN_COLUMNS = (
     "preset", "task", "method", "variant", "demonstrator", "seed", "trial", "stage", "metric", "value", "config_hash",
-    "code_version",
+    "code_version", *HARDWARE_COLUMNS,
 )
 RUN_KEY = ("preset", "task", "method", "variant", "demonstrator", "seed", "trial", "stage", "metric", "config_hash")
 POINT_COLUMNS = (
@@ -94,6 +97,13 @@ def _check_values(frame: pd.DataFrame, columns: Sequence[str], key: Sequence[str
             )
 
 
+def _fill_hardware(frame: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
+    """``frame`` with the hardware columns of ``columns`` it lacks or leaves empty set to ``unrecorded``."""
+    for column in (c for c in HARDWARE_COLUMNS if c in columns):
+        frame[column] = frame[column].astype(object).fillna(UNRECORDED).astype(str) if column in frame else UNRECORDED
+    return frame
+
+
 def read_table(path: Path, columns: Sequence[str] = RUN_COLUMNS, key: Sequence[str] | None = None) -> pd.DataFrame:
     """Read a tidy table; an absent file is an empty table, a malformed one a DataError.
 
@@ -116,6 +126,7 @@ def read_table(path: Path, columns: Sequence[str] = RUN_COLUMNS, key: Sequence[s
         raise DataError(f"results table {path} cannot be read ({error}); restore it or delete it to start afresh") from None
     if "demonstrator" in columns and "demonstrator" not in frame.columns:
         frame.insert(list(columns).index("demonstrator"), "demonstrator", 0)
+    frame = _fill_hardware(frame, columns)
     check_columns(frame, columns, str(path))
     _check_values(frame, columns, key, path)
     return frame
@@ -160,6 +171,7 @@ def upsert(path: Path, rows: pd.DataFrame, key: Sequence[str], columns: Sequence
     Columns the table has beyond ``columns`` are kept (empty in the new rows).
     Returns the new table.
     """
+    rows = _fill_hardware(rows.copy(), columns)
     check_columns(rows, columns, "new rows")
     path = Path(path)
     with locked(path):

@@ -77,6 +77,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from genil.config import REWARD_SCALINGS, PolicyConfig
+from genil.devices import selected_device
 from genil.errors import ConfigError
 from genil.progress import Log
 from genil.rollouts import Act, episode_steps, make_ppo, progress_callback
@@ -318,7 +319,7 @@ class TrainedPolicy:
     def load(cls, directory: Path, index: int) -> TrainedPolicy:
         """The policy :meth:`save` wrote (not its curve); the statistics come back frozen."""
         directory = Path(directory)
-        model = PPO.load(directory / f"ppo_{index}.zip", device="cpu")
+        model = PPO.load(directory / f"ppo_{index}.zip", device=selected_device())
         stats = directory / f"vecnormalize_{index}.pkl"
         if not stats.is_file():
             return cls(model)

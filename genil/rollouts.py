@@ -2,7 +2,7 @@
 
 Shared by the demonstrators (:mod:`genil.demos`), the policy stage
 (:mod:`genil.rl`), the reward probes and D-REX's rollouts. Every PPO is built
-by :func:`make_ppo` (on the CPU), every PPO progress line goes through
+by :func:`make_ppo` (on the selected device, :mod:`genil.devices`), every PPO progress line goes through
 :class:`genil.progress.Progress`, and every rollout (demonstrator checkpoints,
 probes, D-REX, evaluation) steps a single-env VecEnv through
 :func:`episode_steps`.
@@ -16,6 +16,7 @@ import numpy as np
 
 from genil.config import PPOConfig
 from genil.data import Trajectory
+from genil.devices import selected_device
 from genil.progress import Log, Progress
 from genil.tasks import Task
 
@@ -24,7 +25,7 @@ Act = Callable[[np.ndarray], np.ndarray]
 
 
 def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
-    """An SB3 PPO on ``venv`` with the task's policy kind, on the CPU."""
+    """An SB3 PPO on ``venv`` with the task's policy kind, on the selected device (:mod:`genil.devices`)."""
     from stable_baselines3 import PPO
 
     return PPO(
@@ -40,7 +41,7 @@ def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
         ent_coef=ppo.ent_coef,
         policy_kwargs=None if task.domain == "atari" else {"log_std_init": ppo.log_std_init},
         seed=seed,
-        device="cpu",
+        device=selected_device(),
         verbose=0,
     )
 

@@ -36,17 +36,18 @@ from genil.config import ExperimentConfig, resolve_config, to_dict
 from genil.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE, IDENTITY, curve_rows
 from genil.data import DemoSet
 from genil.demos import demos_key, load_or_create_demos
+from genil.devices import selected_device
 from genil.errors import GenilError, unknown_name
 from genil.imports import load_imported_demos
 from genil.methods import Learned, LearnedPolicy, LearnedReward, Method, get_method, load_learned
 from genil.metrics import BEYOND_DEMO_KEYS, extrapolation_metrics, normalise_returns
 from genil.probes import probe_results
 from genil.progress import Log, make_log
-from genil.provenance import code_version, environment_info
+from genil.provenance import code_version, hardware, record_run
 from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, check_results, table_path, upsert
 from genil.rl import evaluate, train_policy
 from genil.seeding import derive_seed, make_rng
-from genil.store import content_hash, write_json, write_text
+from genil.store import content_hash, write_json
 from genil.tasks import Task, get_task
 from genil.variants import check_variant, register_variant
 
@@ -230,7 +231,7 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
             act = learned.policy.act
         else:
             seed = derive_seed("ppo", spec.task, spec.method, spec.seed, trial)
-            reward_fn = learned.model.member_rewards if isinstance(learned, LearnedReward) else None  # None: oracle
+            reward_fn = learned.model.to(selected_device()).member_rewards if isinstance(learned, LearnedReward) else None
             trained = train_policy(task, config.policy, seed, log, reward_fn=reward_fn)
             trained.save(directory, trial)
             act = trained.act(deterministic)
@@ -264,11 +265,11 @@ def demo_returns(demo_set: DemoSet, horizon: int | None) -> tuple[float, float]:
     return float(bad.rewards[:horizon].sum()), float(good.rewards[:horizon].sum())
 
 
-def tidy_rows(spec: RunSpec, key: str, version: str, demo_set: DemoSet, extrapolation: dict | None,
+def tidy_rows(spec: RunSpec, key: str, stamp: dict[str, str], demo_set: DemoSet, extrapolation: dict | None,
               policies: list[dict], horizon: int | None) -> pd.DataFrame:
     rows = []
     base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
-            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key, "code_version": version}
+            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key, **stamp}
     if extrapolation is not None:
         for metric, value in sorted(extrapolation["metrics"].items()):
             rows.append({**base, "trial": 0, "stage": "extrapolation", "metric": metric, "value": float(value)})
@@ -359,15 +360,13 @@ def execute(
     run = resolve_run(spec, cache_dir)
     spec, config, imported, key, directory = run.spec, run.config, run.imported, run.key, run.directory
     check_storable(run, results_dir)
-    sha256 = None if imported is None else imported.metadata["sha256"]
     directory.mkdir(parents=True, exist_ok=True)
     log = make_log(directory / "log.txt", quiet=quiet)
-    version = code_version()
-    write_json(directory / "config.json", {"spec": to_dict(spec), "config": config.to_dict(), "key": key,
-                                           "imported_demos": None if imported is None else {"name": spec.demos, "sha256": sha256}})
-    write_json(directory / "environment.json", environment_info())
-    if command:
-        write_text(directory / "command.txt", command + "\n")
+    device = selected_device()
+    stamp = {"code_version": code_version(), **hardware(device)}
+    imported_demos = None if imported is None else {"name": spec.demos, "sha256": imported.metadata["sha256"]}
+    record_run(directory, {"spec": to_dict(spec), "config": config.to_dict(), "key": key, "imported_demos": imported_demos},
+               device, command)
     log(f"{spec.label()}: stage {stage}, run directory {directory}")
 
     demo_set = imported if imported is not None else load_or_create_demos(config, cache_dir, log, spec.demonstrator)[0]
@@ -387,7 +386,7 @@ def execute(
     if stage in ("policy", "all"):
         policies = policy_stage(run, learned, log)
 
-    rows = tidy_rows(spec, key, version, demo_set, extrapolation, policies, config.policy.max_episode_steps)
+    rows = tidy_rows(spec, key, stamp, demo_set, extrapolation, policies, config.policy.max_episode_steps)
     points = point_rows(spec, key, extrapolation)
     register_variant(results_dir, spec.variant, config)
     if not rows.empty:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -17,6 +18,9 @@ from genil.demos import load_or_create_demos
 from genil.progress import make_log
 
 torch.set_num_threads(1)
+# The suite checks the CPU path, determinism bit for bit included, on a GPU machine too (benchmarks/gpu_check.sh
+# runs the GPU path); genil_main(--device ...) inside a test changes this only under monkeypatch.setenv.
+os.environ["GENIL_DEVICE"] = "cpu"
 
 
 class Postgres:

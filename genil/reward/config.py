@@ -58,9 +58,10 @@ class RewardConfig:
     ``precision``: of the training forward/backward passes. ``"bfloat16"`` is
     CPU autocast mixed precision (fp32 weights, Adam state, segment sums and
     loss; bf16 matmuls and convolutions): on CPUs with AMX it makes the MLP
-    step ~3.5x and the CNN step ~1.4x faster. ``"auto"`` picks bfloat16 where
-    the CPU has AMX tiles and float32 elsewhere (the choice is recorded in
-    :attr:`TrainingReport.precision`). Prediction (``per_step_rewards``,
+    step ~3.5x and the CNN step ~1.4x faster. On a CUDA device (``--device``)
+    ``"bfloat16"`` is CUDA autocast the same way. ``"auto"`` picks bfloat16
+    where the CPU has AMX tiles, or the GPU bf16 support, and float32
+    elsewhere (the choice is recorded in :attr:`TrainingReport.precision`). Prediction (``per_step_rewards``,
     ``predict_returns``, held-out accuracy) is always float32. The default is
     ``"float32"``: a config then gives the same numbers on every CPU, which
     ``"auto"`` does not promise (it depends on the machine).
@@ -80,11 +81,12 @@ class RewardConfig:
     def __post_init__(self) -> None:
         check_fields(self, "reward")
 
-    def resolved_precision(self) -> str:
-        """``precision`` with ``"auto"`` resolved for this CPU."""
+    def resolved_precision(self, device: str = "cpu") -> str:
+        """``precision`` with ``"auto"`` resolved for this CPU, or for the GPU when ``device`` is ``cuda``."""
         if self.precision != "auto":
             return self.precision
-        return "bfloat16" if cpu_has_amx() else "float32"
+        fast = torch.cuda.is_bf16_supported() if device == "cuda" else cpu_has_amx()
+        return "bfloat16" if fast else "float32"
 
     def max_states(self, kind: str) -> int:
         """The resolved cap on distinct states per forward pass for net ``kind``."""

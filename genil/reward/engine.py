@@ -80,27 +80,34 @@ def unique_with_inverse(pool_indices: np.ndarray, n_pool: int) -> tuple[np.ndarr
     return unique, remap[pool_indices]
 
 
+def device_of(net: nn.Module) -> torch.device:
+    """Where ``net``'s weights are (the CPU for a net without any): every tensor of its loss is made there."""
+    weight = next(net.parameters(), None)
+    return torch.device("cpu") if weight is None else weight.device
+
+
 def _unique_states(
-    ranked: RankedSet, pairs: SnippetPairs, which: np.ndarray
+    ranked: RankedSet, pairs: SnippetPairs, which: np.ndarray, device: torch.device
 ) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
     """Distinct pool rows (U,) of pairs ``which``, each snippet state's row among them (S,), its segment (S,)."""
     pool_indices, segment_ids = pairs.flat_indices(ranked, which)
     unique, inverse = unique_with_inverse(pool_indices, len(ranked.pool))
-    return unique, torch.from_numpy(inverse), torch.from_numpy(np.asarray(segment_ids, dtype=np.int64))
+    segments = torch.from_numpy(np.asarray(segment_ids, dtype=np.int64))
+    return unique, torch.from_numpy(inverse).to(device), segments.to(device)
 
 
 def _segment_returns(
     r_unique: torch.Tensor, inverse: torch.Tensor, segments: torch.Tensor, n_pairs: int
 ) -> torch.Tensor:
-    returns = torch.zeros(2 * n_pairs, dtype=r_unique.dtype)
+    returns = torch.zeros(2 * n_pairs, dtype=r_unique.dtype, device=r_unique.device)
     return returns.index_add(0, segments, r_unique[inverse]).view(n_pairs, 2)
 
 
 def _forward_states(net: nn.Module, ranked: RankedSet, indices: np.ndarray, bf16: bool = False) -> torch.Tensor:
-    obs = torch.from_numpy(np.ascontiguousarray(ranked.gather(indices)))
+    obs = torch.from_numpy(np.ascontiguousarray(ranked.gather(indices))).to(device_of(net))
     if not bf16:
         return net(obs)
-    with torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+    with torch.autocast(device_type=obs.device.type, dtype=torch.bfloat16):
         rewards = net(obs)
     return rewards.float()
 
@@ -123,7 +130,7 @@ def snippet_returns(
     small batches and tests.
     """
     which = np.arange(len(pairs.label)) if which is None else np.asarray(which, dtype=np.int64)
-    unique, inverse, segments = _unique_states(ranked, pairs, which)
+    unique, inverse, segments = _unique_states(ranked, pairs, which, device_of(net))
     return _segment_returns(_forward_states(net, ranked, unique), inverse, segments, len(which))
 
 
@@ -157,13 +164,15 @@ def accumulate_pair_gradients(
     one forward with grad. More: a no-grad forward in chunks, then each chunk
     forwarded again with grad and back-propagated with its weights, so memory
     is bounded by one chunk; the gradient is the same. ``precision``:
-    ``"float32"`` or ``"bfloat16"`` (CPU autocast for the net only).
+    ``"float32"`` or ``"bfloat16"`` (autocast for the net only, on the net's device). Every tensor is
+    made on the net's device.
     """
     bf16 = precision == "bfloat16"
     which = np.asarray(which, dtype=np.int64)
     n_pairs = len(which)
-    labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which])
-    unique, inverse, segments = _unique_states(ranked, pairs, which)
+    device = device_of(net)
+    labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which]).to(device)
+    unique, inverse, segments = _unique_states(ranked, pairs, which, device)
     n_unique = len(unique)
     one_pass = n_unique <= max_states
     if one_pass:
@@ -177,7 +186,7 @@ def accumulate_pair_gradients(
     loss = trex_loss(leaf, labels)
     (grad_returns,) = torch.autograd.grad(loss, leaf)
     grad_returns = _flush_tiny(grad_returns).reshape(-1)
-    weights = torch.zeros(n_unique, dtype=grad_returns.dtype).index_add_(0, inverse, grad_returns[segments])
+    weights = torch.zeros(n_unique, dtype=grad_returns.dtype, device=device).index_add_(0, inverse, grad_returns[segments])
     if one_pass:
         r_unique.backward(weights)
     else:
@@ -198,7 +207,8 @@ def pair_accuracy(
     which = np.arange(len(pairs.label)) if which is None else np.asarray(which, dtype=np.int64)
     if len(which) == 0:
         return float("nan")
-    unique, inverse, segments = _unique_states(ranked, pairs, which)
+    device = device_of(net)
+    unique, inverse, segments = _unique_states(ranked, pairs, which, device)
     returns = _segment_returns(_forward_chunks(net, ranked, unique, max_states), inverse, segments, len(which))
-    labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which])
+    labels = torch.from_numpy(np.asarray(pairs.label, dtype=np.int64)[which]).to(device)
     return float(((returns[:, 1] > returns[:, 0]).long() == labels).double().mean())

@@ -17,6 +17,7 @@ from torch import nn
 
 from genil.errors import ConfigError, DataError
 from genil.reward.config import RewardConfig, RewardKind
+from genil.reward.engine import device_of
 from genil.reward.nets import check_net_args, make_reward_net
 from genil.store import atomic_write
 
@@ -73,10 +74,11 @@ class RewardModel(nn.Module):
         return obs
 
     def _pieces(self, obs: np.ndarray, chunk_size: int | None):
-        """(slice, tensor) chunks of at most ``chunk_size`` states (default: the net's cap)."""
+        """(slice, tensor) chunks of at most ``chunk_size`` states (default: the net's cap), on the model's device."""
         chunk = chunk_size or self.config.max_states(self.kind)
+        device = device_of(self)
         for start in range(0, len(obs), chunk):
-            yield slice(start, start + chunk), torch.from_numpy(np.ascontiguousarray(obs[start : start + chunk]))
+            yield slice(start, start + chunk), torch.from_numpy(np.ascontiguousarray(obs[start : start + chunk])).to(device)
 
     @torch.no_grad()
     def per_step_rewards(self, obs: np.ndarray, chunk_size: int | None = None) -> np.ndarray:
@@ -84,7 +86,7 @@ class RewardModel(nn.Module):
         obs = self._check_observations(obs, "observations")
         out = np.empty(len(obs), dtype=np.float32)
         for where, piece in self._pieces(obs, chunk_size):
-            out[where] = self(piece).numpy()
+            out[where] = self(piece).cpu().numpy()
         return out
 
     @torch.no_grad()
@@ -94,7 +96,7 @@ class RewardModel(nn.Module):
         out = np.empty((len(self.members), len(obs)), dtype=np.float32)
         for where, piece in self._pieces(obs, chunk_size):
             for k, member in enumerate(self.members):
-                out[k, where] = member(piece).numpy()
+                out[k, where] = member(piece).cpu().numpy()
         return out
 
     @torch.no_grad()

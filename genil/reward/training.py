@@ -6,7 +6,8 @@ minibatches (:func:`genil.reward.engine.accumulate_pair_gradients`, then one
 Adam step), each epoch closed by the member's held-out pair accuracy.
 
 Torch threads are whatever the caller set; nothing here changes them, nor the
-global torch RNG.
+global torch RNG. Each member is made on the CPU (the same initial weights on
+every device), trained on ``device`` and the model is handed back on the CPU.
 """
 
 from __future__ import annotations
@@ -92,6 +93,7 @@ class _Setup:
     precision: str
     say: Callable[[str], Any]
     callback: Callback | None
+    device: str = "cpu"
 
 
 @dataclass
@@ -164,14 +166,16 @@ def train_reward(
     log: Callable[[str], Any] | None = None,
     *,
     callback: Callback | None = None,
+    device: str = "cpu",
 ) -> tuple[RewardModel, TrainingReport]:
     """Train a T-REX reward ensemble on ranked snippet ``pairs`` of ``ranked``.
 
     ``rng`` draws, in order: the held-out split (``pairs.split``), then per
     member an init seed and a shuffling seed. Same ``rng`` state, same weights
-    (CPU). ``callback(progress)`` runs after each optimiser step; returning
-    True ends the current member's training early (its partial epoch is
-    recorded; later members train normally).
+    (on one machine and device). ``callback(progress)`` runs after each optimiser
+    step; returning True ends the current member's training early (its partial
+    epoch is recorded; later members train normally). ``device``: ``cpu`` or
+    ``cuda`` (:mod:`genil.devices`), where the members train.
     """
     shape, mask_arr = check_net_args(model_kind, obs_shape, mask)
     _check_training_data(ranked, pairs, shape)
@@ -183,20 +187,22 @@ def train_reward(
         heldout,
         config,
         config.max_states(model_kind),
-        config.resolved_precision(),
+        config.resolved_precision(device),
         log or (lambda _message: None),
         callback,
+        device,
     )
     started = time.perf_counter()
     members: list[nn.Module] = []
     records: list[EpochRecord] = []
     for member in range(config.ensemble_size):
-        net = make_reward_net(model_kind, shape, mask_arr, config, int(seeds[member, 0]))
+        net = make_reward_net(model_kind, shape, mask_arr, config, int(seeds[member, 0])).to(device)
         records += _train_member(setup, net, member, np.random.default_rng(int(seeds[member, 1])))
         members.append(net)
     model = RewardModel(model_kind, shape, mask_arr, config, members)
     model.eval()
     ensemble_acc = _ensemble_heldout_accuracy(setup, model, records[-1])
+    model.cpu()
     report = TrainingReport(
         tuple(records), len(train), len(heldout), ensemble_acc, time.perf_counter() - started, setup.precision
     )
