@@ -1,4 +1,4 @@
-"""``python -m genil``: demos (and demos import), run, grid, leaderboard, compare, db.
+"""``python -m genil``: demos (and demos import, demos export), run, grid, leaderboard, compare, db.
 
 Bad input ends with one ``error:`` line naming the input and the fix, and
 exit status 2; nothing already stored is overwritten.
@@ -111,6 +111,18 @@ def cmd_demos_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos_export(args: argparse.Namespace) -> int:
+    from genil.config import resolve_config
+    from genil.exports import export_demos
+
+    config = resolve_config(args.preset, args.task, args.overrides)
+    manifest = export_demos(config, args.cache_dir, args.demo_seed, args.to)
+    print(manifest.parent)
+    print(f"import it elsewhere with: python -m genil demos import --task {args.task} --from {manifest.parent} "
+          f"--name {args.task}-{args.preset}-demo{args.demo_seed}")
+    return 0
+
+
 def _grid_options(args: argparse.Namespace):
     from genil.grid import GridOptions
 
@@ -203,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     demos.add_argument("--jobs", type=int, default=1, help="demonstrators trained at once (default: 1)")
     _common(demos)
     demos.set_defaults(func=cmd_demos)
-    demos_sub = demos.add_subparsers(dest="demos_command", metavar="import")
+    demos_sub = demos.add_subparsers(dest="demos_command", metavar="import | export")
     imports = demos_sub.add_parser("import", help="store trajectories you already have as a demo set NAME")
     add_tasks(imports, "--task", required=True)
     imports.add_argument("--from", dest="source", required=True, metavar="PATH",
@@ -214,6 +226,15 @@ def build_parser() -> argparse.ArgumentParser:
     imports.add_argument("--replace", action="store_true", help="overwrite an imported set of the same name")
     add_cache_dir(imports)
     imports.set_defaults(func=cmd_demos_import)
+    exports = demos_sub.add_parser("export", help="write a cached demo set as a folder `demos import` reads")
+    add_tasks(exports, "--task", required=True)
+    exports.add_argument("--demo-seed", type=int, default=0, help="the demonstrator seed (default: 0)")
+    add_preset(exports)
+    exports.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                         help="the demos.* overrides the set was made with (repeatable)")
+    exports.add_argument("--to", type=Path, required=True, metavar="DIR", help="a new (or empty) folder")
+    add_cache_dir(exports)
+    exports.set_defaults(func=cmd_demos_export)
 
     run = sub.add_parser("run", help="one (task, method, seed) run")
     add_tasks(run, "--task", required=True)
