@@ -30,6 +30,7 @@ from genil.demonstrators import room_ratio
 from genil.devices import selected_device
 from genil.errors import DataError
 from genil.progress import Log, Progress
+from genil.provenance import hardware
 from genil.rollouts import make_ppo, record_episodes
 from genil.seeding import derive_seed
 from genil.store import atomic_write, content_hash, locked, write_json
@@ -201,6 +202,7 @@ def _load_or_create_demos(config: ExperimentConfig, demonstrator: int, directory
             "key": demos_key(task, demo_config, demonstrator),
             "code_version": DEMOS_CODE_VERSION,
             "resumed_from": resumed_from,
+            "hardware": hardware(selected_device()),  # where it was recorded: demonstrators differ across CPUs
             "seconds": round(time.perf_counter() - started, 1),
         },
     )

@@ -28,6 +28,7 @@ from genil.data import DemoSet, Trajectory
 from genil.demos import demos_dir, demos_key
 from genil.errors import DataError
 from genil.imports import MANIFEST
+from genil.provenance import HARDWARE_COLUMNS, UNRECORDED
 from genil.tasks import get_task
 
 
@@ -62,6 +63,8 @@ def export_demos(config: ExperimentConfig, cache_dir: Path, demonstrator: int, t
         raise DataError(f"{to} exists and is not an empty folder; give --to a new folder (nothing was written)")
     demo_set = cached_demo_set(config, cache_dir, demonstrator)
     key = demos_key(get_task(config.task), config.demos, demonstrator)
+    made_on = demo_set.metadata.get("hardware")
+    where = " / ".join(made_on.get(c, UNRECORDED) for c in HARDWARE_COLUMNS) if isinstance(made_on, dict) else UNRECORDED
     order = [demo_set.bad, demo_set.good, *demo_set.unseen]
     to.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{to.name}.", dir=to.parent))
@@ -77,7 +80,7 @@ def export_demos(config: ExperimentConfig, cache_dir: Path, demonstrator: int, t
                              "episode": trajectory.episode, "terminated": bool(trajectory.terminated)})
         manifest = {"task": config.task, "episodes": episodes,
                     "description": f"{config.task} demonstrator {demonstrator} of preset {config.preset} "
-                                   f"(demos key {key}), written by `python -m genil demos export`"}
+                                   f"(demos key {key}; CPU / torch / device: {where}), written by `python -m genil demos export`"}
         (staging / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
         if to.exists():
             to.rmdir()  # empty, checked above

@@ -114,12 +114,13 @@ def environment_info(device: str = "cpu") -> dict[str, Any]:
 
 
 def record_run(directory: Path, record: dict[str, Any], device: str, command: str = "") -> None:
-    """Beside a run computed on ``device``: ``config.json`` (``record`` plus the device, requested and used),
-    ``environment.json`` (:func:`environment_info`) and, when given, ``command.txt``."""
+    """Beside a run computed on ``device``: ``config.json`` (``record`` plus the device, requested and used, and
+    the :func:`hardware`), ``environment.json`` (:func:`environment_info`) and, when given, ``command.txt``."""
     from genil.devices import device_setting
     from genil.store import write_json, write_text
 
-    write_json(directory / "config.json", {**record, "device": {"setting": device_setting(), "used": device}})
+    write_json(directory / "config.json", {**record, "device": {"setting": device_setting(), "used": device},
+                                           "hardware": hardware(device)})
     write_json(directory / "environment.json", environment_info(device))
     if command:
         write_text(directory / "command.txt", command + "\n")

@@ -3,6 +3,7 @@ import numpy as np
 from genil.config import preset
 from genil.data import DemoSet
 from genil.demos import demos_dir, load_or_create_demos
+from genil.provenance import hardware
 from genil.tasks import get_task
 
 
@@ -20,6 +21,7 @@ def test_smoke_halfcheetah_demos_have_a_real_spread_of_quality(halfcheetah_demos
     checkpoints = np.array([t.checkpoint for t in demo_set.unseen_trajectories])
     assert np.corrcoef(checkpoints, unseen)[0, 1] > 0.5
     assert bad.actions.shape == (len(bad), 6) and bad.observations.dtype == np.float32
+    assert demo_set.metadata["hardware"] == hardware("cpu"), "a demo set names the CPU, torch and device it was made on"
 
 
 def test_demos_are_cached_by_content(halfcheetah_demos, cache_dir):

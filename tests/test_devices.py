@@ -92,7 +92,7 @@ def test_the_device_is_recorded_beside_the_run_and_on_its_rows_but_not_in_its_ke
     monkeypatch.setenv(DEVICE_VARIABLE, "auto")
     result = execute(spec, "extrapolation", results_dir=results, cache_dir=cache, quiet=True)
     stored = json.loads((result.directory / "config.json").read_text())
-    assert stored["device"] == {"setting": "auto", "used": "cpu"}
+    assert stored["device"] == {"setting": "auto", "used": "cpu"} and stored["hardware"] == hardware("cpu")
     assert "device" not in stored["config"], "an execution setting, not part of the experiment's config"
     environment = json.loads((result.directory / "environment.json").read_text())
     assert environment["hardware"] == hardware("cpu")

@@ -42,6 +42,7 @@ def test_an_exported_demo_set_imports_back_to_identical_arrays(cache, tmp_path, 
     assert out.splitlines()[0] == str(folder) and "demos import --task halfcheetah" in out
     manifest = json.loads((folder / "manifest.json").read_text())
     assert manifest["task"] == "halfcheetah" and "demonstrator 0 of preset smoke" in manifest["description"]
+    assert "CPU / torch / device: unrecorded" in manifest["description"], "the fixture predates the hardware record"
     assert sorted(p.name for p in folder.iterdir()) == sorted([e["file"] for e in manifest["episodes"]] + ["manifest.json"])
     code, _, err = _cli(capsys, "demos", "import", "--task", "halfcheetah", "--from", str(folder), "--name", "shared",
                         "--cache-dir", str(tmp_path / "elsewhere"))
