@@ -40,6 +40,7 @@ import torch
 from genil.cloning import ClonedPolicy
 from genil.config import ExperimentConfig
 from genil.data import Demonstrations, StateOnlyDemos
+from genil.devices import selected_device
 from genil.errors import DataError
 from genil.genetic import GeneticConfig, breed, initial_ranked_set
 from genil.progress import Log
@@ -141,7 +142,8 @@ def learn_reward(
     pairs = sample_snippet_pairs(ranked, config.snippets, rng)
     log(f"{task.name}: {len(pairs)} snippet pairs from {len(ranked.trajectories)} ranked trajectories")
     model, training = train_reward(
-        ranked, pairs, task.reward_net, ranked.pool.shape[1:], task.frame_mask(), config.reward, rng, log
+        ranked, pairs, task.reward_net, ranked.pool.shape[1:], task.frame_mask(), config.reward, rng, log,
+        device=selected_device(),
     )
     report = dict(report or {})
     report["ranked_trajectories"] = [

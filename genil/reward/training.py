@@ -7,8 +7,7 @@ Adam step), each epoch closed by the member's held-out pair accuracy.
 
 Torch threads are whatever the caller set; nothing here changes them, nor the
 global torch RNG. Each member is made on the CPU (the same initial weights on
-every device), trained on the selected device (:mod:`genil.devices`, unless
-told another) and the model is handed back on the CPU.
+every device), trained on ``device`` and the model is handed back on the CPU.
 """
 
 from __future__ import annotations
@@ -24,7 +23,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from genil.devices import selected_device
 from genil.errors import ConfigError, DataError
 from genil.ranking import RankedSet, SnippetPairs
 from genil.reward.config import RewardConfig, RewardKind
@@ -168,7 +166,7 @@ def train_reward(
     log: Callable[[str], Any] | None = None,
     *,
     callback: Callback | None = None,
-    device: str | None = None,
+    device: str = "cpu",
 ) -> tuple[RewardModel, TrainingReport]:
     """Train a T-REX reward ensemble on ranked snippet ``pairs`` of ``ranked``.
 
@@ -177,9 +175,8 @@ def train_reward(
     (on one machine and device). ``callback(progress)`` runs after each optimiser
     step; returning True ends the current member's training early (its partial
     epoch is recorded; later members train normally). ``device``: ``cpu`` or
-    ``cuda``, where the members train (None: :func:`genil.devices.selected_device`).
+    ``cuda`` (:mod:`genil.devices`), where the members train.
     """
-    device = device or selected_device()
     shape, mask_arr = check_net_args(model_kind, obs_shape, mask)
     _check_training_data(ranked, pairs, shape)
     train, heldout = _split_pairs(pairs, config.heldout_fraction, rng)
