@@ -35,6 +35,7 @@ import pandas as pd
 
 from genil.errors import DataError
 from genil.paired import MIN_DEMONSTRATORS, compare_paired
+from genil.provenance import mixed_hardware
 from genil.registry import CALIBRATION, PRESETS, REGISTRY
 from genil.results import describe_available, load_runs, table_path
 from genil.significance import AGGREGATE, compare_by_task
@@ -255,6 +256,7 @@ def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str,
     skipped = order_tasks((per_method[a] | per_method[b]) - set(common))
     notes += [f"skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []
     chosen = rows[rows["task"].isin(common)]
+    notes += mixed_hardware(chosen)
     order = {t: i for i, t in enumerate(common)}
     return chosen.iloc[np.argsort([order[t] for t in chosen["task"]], kind="stable")], common, notes
 
