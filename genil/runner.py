@@ -22,7 +22,6 @@ Rows then go to the tidy tables in the results directory (see
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -39,13 +38,14 @@ from genil.demos import demos_key, load_or_create_demos
 from genil.errors import GenilError, unknown_name
 from genil.imports import load_imported_demos
 from genil.methods import Learned, LearnedPolicy, LearnedReward, Method, get_method, load_learned
-from genil.metrics import BEYOND_DEMO_KEYS, extrapolation_metrics, normalise_returns
+from genil.metrics import extrapolation_metrics, normalise_returns
 from genil.probes import probe_results
 from genil.progress import Log, make_log
 from genil.provenance import code_version, environment_info
 from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, check_results, table_path, upsert
 from genil.rl import evaluate, train_policy
 from genil.seeding import derive_seed, make_rng
+from genil.stages import CorruptStage, read_extrapolation, read_fit_report, read_policy_record
 from genil.store import content_hash, write_json, write_text
 from genil.tasks import Task, get_task
 from genil.variants import check_variant, register_variant
@@ -137,21 +137,20 @@ def run_directory(cache_dir: Path, spec: RunSpec, key: str) -> Path:
     return Path(cache_dir) / "runs" / spec.preset / spec.task / spec.method / f"demo{spec.demonstrator}-seed{spec.seed}-{key}"
 
 
-def _read_json(path: Path) -> Any | None:
-    """A stage file, or None when it is absent or unreadable (then the stage reruns)."""
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+def _usable(read: Any, log: Log, label: str) -> Any | None:
+    """A stage file's checked content (:mod:`genil.stages`), or None (logged when corrupt): then the stage reruns."""
+    if isinstance(read, CorruptStage):
+        log(f"{label}: {read}; running that stage again")
         return None
+    return read
 
 
 def fit_or_load(run: RunContext, demo_set: DemoSet, log: Log) -> tuple[Learned, bool]:
-    report = _read_json(run.directory / "fit.json")
+    report = _usable(read_fit_report(run.directory / "fit.json"), log, run.spec.label())
     if report is not None:
         learned = load_learned(run.directory, report)
         if learned is not None:
             return learned, True
-    if (run.directory / "fit.json").exists():
         log(f"{run.spec.label()}: the cached fit in {run.directory} is unreadable or incomplete; fitting again")
     spec = run.spec
     demos = demo_set.observations_only() if run.method.observation_only else demo_set.training_view()
@@ -163,19 +162,13 @@ def fit_or_load(run: RunContext, demo_set: DemoSet, log: Log) -> tuple[Learned, 
     return learned, False
 
 
-def _cached_extrapolation(directory: Path) -> dict | None:
-    """The stored extrapolation stage, or None when absent or made before the beyond-demo metrics existed."""
-    cached = _read_json(directory / "extrapolation.json")
-    if cached is None or not set(BEYOND_DEMO_KEYS) <= set(cached.get("metrics", {})):
-        return None
-    return cached
 
 
-def extrapolation_stage(run: RunContext, learned: Learned, demo_set: DemoSet) -> dict | None:
+def extrapolation_stage(run: RunContext, learned: Learned, demo_set: DemoSet, log: Log) -> dict | None:
     """Learned vs true return on the demos and the unseen trajectories (reward methods only)."""
     if not isinstance(learned, LearnedReward):
         return None
-    cached = _cached_extrapolation(run.directory)
+    cached = _usable(read_extrapolation(run.directory / "extrapolation.json"), log, run.spec.label())
     if cached is not None:
         return cached
     roles = [("bad", demo_set.bad), ("good", demo_set.good)] + [("unseen", i) for i in demo_set.unseen]
@@ -221,7 +214,7 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
     results = []
     for trial in range(n_models):
         path = directory / f"policy_{trial}.json"
-        cached = _read_json(path)
+        cached = _usable(read_policy_record(path, trial), log, spec.label())
         if cached is not None:
             results.append(cached)
             continue
@@ -377,8 +370,9 @@ def execute(
     cached = ["fit"] if fit_cached else []
     extrapolation = None
     if stage in ("extrapolation", "all"):
-        cached += ["extrapolation"] if _cached_extrapolation(directory) is not None else []
-        extrapolation = extrapolation_stage(run, learned, demo_set)
+        stored = read_extrapolation(directory / "extrapolation.json")
+        cached += ["extrapolation"] if stored is not None and not isinstance(stored, CorruptStage) else []
+        extrapolation = extrapolation_stage(run, learned, demo_set, log)
         if extrapolation is not None:
             m = extrapolation["metrics"]
             log(f"{spec.label()}: unseen spearman {m['spearman']:.3f}, kendall {m['kendall']:.3f}, "

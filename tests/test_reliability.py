@@ -339,7 +339,8 @@ def test_a_corrupted_cache_entry_is_recomputed_not_trusted(finished_run, tmp_pat
         assert json.loads(target.read_text()) == json.loads((first.directory / name).read_text())
     else:
         assert "fit" not in again.cached_stages
-        assert "is unreadable or incomplete; fitting again" in (directory / "log.txt").read_text()
+        said = "fit.json is corrupt (unreadable" if name == "fit.json" else "is unreadable or incomplete; fitting again"
+        assert said in (directory / "log.txt").read_text()
         fresh, before = RewardModel.load(directory / "reward.pt").state_dict(), first.directory / "reward.pt"
         for key, tensor in RewardModel.load(before).state_dict().items():
             assert torch.equal(tensor, fresh[key])
