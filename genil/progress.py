@@ -8,6 +8,8 @@ from collections.abc import Callable
 from datetime import timedelta
 from pathlib import Path
 
+from genil.store import cannot_write
+
 Log = Callable[[str], None]
 
 
@@ -19,9 +21,12 @@ def make_log(log_file: Path | None = None, quiet: bool = False) -> Log:
         if not quiet:
             print(line, file=sys.stderr, flush=True)
         if log_file is not None:
-            log_file.parent.mkdir(parents=True, exist_ok=True)
-            with open(log_file, "a") as handle:
-                handle.write(line + "\n")
+            try:
+                log_file.parent.mkdir(parents=True, exist_ok=True)
+                with open(log_file, "a") as handle:
+                    handle.write(line + "\n")
+            except OSError as error:
+                raise cannot_write(log_file, error.strerror or str(error)) from None
 
     return log
 

@@ -30,16 +30,39 @@ def _umask() -> int:
     return mask
 
 
+def write_failure(error: BaseException) -> str | None:
+    """Why a write failed when ``error`` says the storage refused it (full disk, quota, read-only, ...), else None.
+
+    torch's zip writer reports a failed write as a RuntimeError of its own, not as an OSError.
+    """
+    if isinstance(error, OSError):
+        return error.strerror or str(error)
+    if isinstance(error, RuntimeError) and any(s in str(error) for s in ("PytorchStreamWriter", "inline_container")):
+        return "the file could not be written out (is the disk full?)"
+    return None
+
+
+def cannot_write(path: Path, reason: str) -> GenilError:
+    return GenilError(f"cannot write {path}: {reason}; free space there or choose another directory, then run the "
+                      "command again (nothing stored was changed)")
+
+
 def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)``, then rename ``tmp_path`` onto ``path``.
 
     The temporary file lives in the same folder (same filesystem) and keeps
     ``path``'s suffix so that writers keyed on the suffix (numpy, pandas)
     do not append another one. The file gets the mode the umask gives any
-    new file (not mkstemp's 0600), so a shared folder stays readable. On any error the temporary file is removed and
-    ``path`` is left as it was.
+    new file (not mkstemp's 0600), so a shared folder stays readable. A
+    ``path`` that is a symbolic link is written through: its target is
+    replaced, the link kept. On any error the temporary file is removed and
+    ``path`` is left as it was; a storage failure (e.g. a full disk) is a
+    :class:`GenilError` naming the path.
     """
-    path = Path(path)
+    path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
+    if path.is_dir():
+        raise GenilError(f"{path} is a directory, so the file cannot be written there; move it away "
+                         "(nothing was written)")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
@@ -52,6 +75,10 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         # mkstemp creates 0600; a shared results folder needs the mode any other new file would get.
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
+    except Exception as error:
+        if (reason := write_failure(error)) is None:
+            raise
+        raise cannot_write(path, reason) from None
     finally:
         tmp.unlink(missing_ok=True)
     return path
