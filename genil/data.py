@@ -30,6 +30,8 @@ from genil.store import atomic_write
 
 FORMAT_NAME = "genil-demos"
 FORMAT_VERSION = 1
+REGENERATE = "regenerate it with `python -m genil demos`"
+"""What a malformed recorded demo file's error advises (an imported set's names its import command)."""
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -196,8 +198,8 @@ class DemoSet:
         return atomic_write(Path(path), lambda tmp: np.savez_compressed(tmp, **arrays))
 
     @classmethod
-    def load(cls, path: Path) -> DemoSet:
-        """Read a set written by :meth:`save`; malformed files raise :class:`DataError`."""
+    def load(cls, path: Path, remedy: str = REGENERATE) -> DemoSet:
+        """Read a set written by :meth:`save`; malformed files raise :class:`DataError` ending with ``remedy``."""
         path = Path(path)
         if path.exists() and not path.is_file():
             raise DataError(f"demo file {path} is a directory, not a demo file; move it away (or delete it) so that "
@@ -212,9 +214,9 @@ class DemoSet:
                 if header.get("version") != FORMAT_VERSION:
                     raise DataError(
                         f"{path} has demo format version {header.get('version')}, this code reads version "
-                        f"{FORMAT_VERSION}; regenerate it with `python -m genil demos`"
+                        f"{FORMAT_VERSION}; {remedy}"
                     )
-                _check_header(header, path)
+                _check_header(header, path, remedy)
                 trajectories = tuple(
                     Trajectory(
                         observations=archive[f"observations_{k}"],
@@ -229,7 +231,7 @@ class DemoSet:
         except (zipfile.BadZipFile, EOFError, OSError, KeyError, ValueError, json.JSONDecodeError) as error:
             raise DataError(
                 f"demo file {path} is truncated or corrupt ({type(error).__name__}: {error}); "
-                "delete it and regenerate it with `python -m genil demos`"
+                f"delete it and {remedy}"
             ) from None
         demo_set = cls(
             task=header["task"],
@@ -240,7 +242,7 @@ class DemoSet:
             metadata=header.get("metadata", {}),
         )
         if list(demo_set.observation_shape) != header["observation_shape"]:
-            raise DataError(f"demo file {path}: header and arrays disagree on the observation shape; regenerate it")
+            raise DataError(f"demo file {path}: header and arrays disagree on the observation shape; {remedy}")
         return demo_set
 
 
@@ -256,9 +258,9 @@ def _is(value: Any, kind: type) -> bool:
     return isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
 
 
-def _check_header(header: Any, path: Path) -> None:
+def _check_header(header: Any, path: Path, remedy: str) -> None:
     """Every header key a reader uses is present and of its type; no trajectory entry has unknown keys."""
-    regenerate = "; regenerate it with `python -m genil demos`"
+    regenerate = f"; {remedy}"
     if not isinstance(header, dict):
         raise DataError(f"demo file {path}: its header is not a mapping{regenerate}")
     for key, kind in _HEADER.items():

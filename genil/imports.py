@@ -25,6 +25,7 @@ ids) and every other episode is unseen.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import re
 import zipfile
@@ -46,6 +47,9 @@ ROLES = ("bad", "good", "unseen")
 MIN_UNSEEN = 3
 ENTRY_FIELDS = {"file", "role", "checkpoint", "episode", "terminated"}
 MANIFEST_FIELDS = {"task", "episodes", "description"}
+INT64_MAX = 2**63 - 1
+INTEGER_RANGES = {"checkpoint": (-1, INT64_MAX), "episode": (0, INT64_MAX)}
+"""Manifest integers and their ranges: -1 is an unknown checkpoint; both go to int64 columns of the tidy tables."""
 NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 MANIFEST_EXAMPLE = '{"episodes": [{"file": "ep0.npz", "role": "bad"}, {"file": "ep1.npz", "role": "good"}, ...]}'
 
@@ -77,7 +81,8 @@ def load_imported_demos(cache_dir: Path, task: str, name: str) -> DemoSet:
             f"(imported sets of {task}: {names}); import it with "
             f"`python -m genil demos import --task {task} --from PATH --name {name}`"
         )
-    demo_set = DemoSet.load(path)
+    remedy = f"import it again with `python -m genil demos import --task {task} --from PATH --name {name} --replace`"
+    demo_set = DemoSet.load(path, remedy=remedy)
     spec = get_task(task)
     demo_set.check_task(spec.name, spec.observation_shape, str(path))
     return dataclasses.replace(demo_set, metadata={**demo_set.metadata, "sha256": file_sha256(path)})
@@ -110,9 +115,11 @@ def make_trajectory(observations: Any, actions: Any, rewards: Any, label: str, *
     """A validated :class:`Trajectory`; float observations become float32, rewards float64 (as recorded demos)."""
     arrays = {"observations": observations, "actions": actions, "rewards": rewards}
     for key, value in arrays.items():
-        if not isinstance(value, np.ndarray) or not np.issubdtype(value.dtype, np.number):
+        real = isinstance(value, np.ndarray) and (np.issubdtype(value.dtype, np.integer)
+                                                  or np.issubdtype(value.dtype, np.floating))
+        if not real:
             kind = f"an array of dtype {value.dtype}" if isinstance(value, np.ndarray) else type(value).__name__
-            raise DataError(f"{label}: {key} must be a numeric array, got {kind}")
+            raise DataError(f"{label}: {key} must be a real numeric (integer or float) array, got {kind}")
         if value.ndim == 0:
             raise DataError(f"{label}: {key} is a scalar; it must have one entry per step")
     if rewards.ndim != 1:
@@ -122,6 +129,15 @@ def make_trajectory(observations: Any, actions: Any, rewards: Any, label: str, *
     if np.issubdtype(observations.dtype, np.floating):
         observations = observations.astype(np.float32)
     return Trajectory(observations=observations, actions=actions, rewards=rewards.astype(np.float64), label=label, **info)
+
+
+def _content_digest(trajectory: Trajectory) -> str:
+    """sha256 of a trajectory's arrays (shapes, dtypes and bytes): equal for two copies of one episode."""
+    digest = hashlib.sha256()
+    for array in (trajectory.observations, trajectory.actions, trajectory.rewards):
+        digest.update(f"{array.dtype.str}{array.shape}".encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
 
 
 def assemble(task: Task, labelled: Labelled, metadata: dict) -> DemoSet:
@@ -136,6 +152,7 @@ def assemble(task: Task, labelled: Labelled, metadata: dict) -> DemoSet:
     action_shape = tuple(env.action_space.shape)
     env.close()
     seen: dict[tuple[int, int], str] = {}
+    contents: dict[str, str] = {}
     for _, t in labelled:
         if tuple(t.observations.shape[1:]) != observation_shape:
             raise DataError(f"{t.label} has observations of shape {tuple(t.observations.shape[1:])}, but task "
@@ -148,6 +165,10 @@ def assemble(task: Task, labelled: Labelled, metadata: dict) -> DemoSet:
         if other != t.label:
             raise DataError(f"{t.label} and {other} both have checkpoint {t.checkpoint} episode {t.episode}; "
                             "give each trajectory its own (checkpoint, episode)")
+        other = contents.setdefault(_content_digest(t), t.label)
+        if other != t.label:
+            raise DataError(f"{t.label} and {other} hold the same episode (identical observations, actions and "
+                            "rewards); copies would be scored as different trajectories, so list it once")
     bad, good = by_role["bad"][0], by_role["good"][0]
     if not bad.episode_return < good.episode_return:
         raise DataError(f"the bad demo {bad.label} has true return {bad.episode_return:.1f}, not below the good demo "
@@ -183,6 +204,10 @@ def _entries(folder: Path, task: Task) -> list[dict]:
             # bool is an int subclass: a checkpoint of true is a typo, not 1.
             if not isinstance(value, types[key]) or (types[key] is int and isinstance(value, bool)):
                 raise DataError(f"{where}: {key} must be a {types[key].__name__}, got {value!r}")
+            if key in INTEGER_RANGES and not INTEGER_RANGES[key][0] <= value <= INTEGER_RANGES[key][1]:
+                low, high = INTEGER_RANGES[key]
+                raise DataError(f"{where}: {key} {value} is out of range; it must be an integer in {low}..{high} "
+                                "(stored in int64 table columns)")
         if Path(entry["file"]).name != entry["file"] or not (folder / entry["file"]).is_file():
             raise DataError(f"{where}: file {entry['file']!r} is not a file in {folder}; list the folder's own .npz files")
         if entry["role"] not in ROLES:
