@@ -118,8 +118,7 @@ def resolve_storage(storage: str, attempts: int = 4, *, heartbeat: float | None 
     """
     for attempt in range(attempts):
         try:
-            if storage.startswith("sqlite:///") and storage != "sqlite:///:memory:":
-                path = Path(storage.removeprefix("sqlite:///"))
+            if storage.startswith("sqlite:///") and (path := storage_file(storage)) is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 with locked(path):
                     return _open(storage, heartbeat, on_stale)
@@ -133,6 +132,15 @@ def resolve_storage(storage: str, attempts: int = 4, *, heartbeat: float | None 
                 "use sqlite:///path.db, postgresql://user:pass@host/db, mysql://... or journal:path.log"
             ) from None
     raise AssertionError("unreachable")
+
+
+def storage_file(storage: str) -> Path | None:
+    """The local file behind a ``sqlite:///path`` or ``journal:path`` storage URL (None for a server or memory)."""
+    if storage.startswith("journal:"):
+        return Path(storage.removeprefix("journal:"))
+    if storage.startswith("sqlite:///") and storage != "sqlite:///:memory:":
+        return Path(storage.removeprefix("sqlite:///"))
+    return None
 
 
 def open_study(storage: str, study_name: str, **kwargs):
@@ -169,7 +177,18 @@ def _lost_connection(error: BaseException | None) -> BaseException | None:
 
 @contextlib.contextmanager
 def storage_connection(storage: str) -> Iterator[None]:
-    """Turn a lost database connection into a :class:`GenilError` that says how to resume."""
+    """Turn a lost database connection into a :class:`GenilError` that says how to resume.
+
+    A background thread that loses the connection (Optuna's heartbeat thread) ends quietly meanwhile:
+    the worker's own next call meets the same loss and says it once.
+    """
+    previous = threading.excepthook
+
+    def quiet(args) -> None:
+        if _lost_connection(args.exc_value) is None:
+            previous(args)
+
+    threading.excepthook = quiet
     try:
         yield
     except Exception as error:
@@ -183,6 +202,8 @@ def storage_connection(storage: str) -> Iterator[None]:
             "no finished trial is lost. Restart this worker with the same command once the database is back: "
             f"its running trial is marked failed after {STALE_AFTER_BEATS} missed heartbeats and run again"
         ) from None
+    finally:
+        threading.excepthook = previous
 
 
 def mark_worker(trial) -> None:

@@ -31,6 +31,7 @@ from genil.studies import (
     redact,
     resolve_storage,
     storage_connection,
+    storage_file,
 )
 
 DEFAULT_STUDY_NAME = "genil-sweep-{task}-{objective}-{preset}"
@@ -123,6 +124,10 @@ def sweep(args: argparse.Namespace, mode: str) -> int:
                               "or leave that parameter out of --params / --space")
     log = make_log(Path(args.results_dir) / "sweeps" / args.preset / "sweep.log", quiet=args.quiet)
     storage_url = args.storage or default_storage(args.results_dir, args.preset)
+    stored = storage_file(storage_url)
+    if mode == "summary" and stored is not None and not stored.is_file():  # a view reads; it creates no storage
+        raise GenilError(f"no sweep storage at {stored}; run `python -m ablations.sweep run ...` first, or pass "
+                         "the --storage (and --results-dir) that sweep used")
     with storage_connection(storage_url):
         return _sweep(args, mode, space, log, storage_url)
 
