@@ -116,12 +116,14 @@ class TrialObjective:
 
     ``heartbeat``: seconds between this worker's own beats (:class:`genil.studies.Heartbeat`),
     or None where the storage's Optuna heartbeat shows that the trial is alive.
-    After a trial another worker failed as stale, :attr:`lost` holds its number.
+    After a trial another worker failed as stale, :attr:`lost` holds its number; :attr:`current` is the
+    number of the trial started last.
     """
 
     def __init__(self, ctx: SweepContext, n_trials: int, log: Log, heartbeat: float | None):
         self.ctx, self.n_trials, self.log, self.heartbeat = ctx, n_trials, log, heartbeat
         self.lost: int | None = None
+        self.current: int | None = None  # the number of the trial this worker runs or ran last
 
     def __call__(self, trial: optuna.Trial) -> float:
         # Optuna only stops after a trial (MaxTrialsCallback): two workers can ask for the last slot at once.
@@ -130,6 +132,7 @@ class TrialObjective:
             trial.set_user_attr("surplus", True)
             raise SurplusTrial(f"trial {trial.number}: the {self.n_trials} trial slots are taken by other workers")
         started = time.perf_counter()
+        self.current = trial.number
         try:
             try:
                 if self.heartbeat is None:

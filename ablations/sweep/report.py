@@ -38,7 +38,9 @@ def _notes(trials: Sequence[FrozenTrial]) -> dict[int, str]:
         if t.state == TrialState.FAIL and t.user_attrs.get("surplus"):
             parts = ["surplus: the trial limit was reached by other workers; never run"]
         if t.number in rerun_as:
-            parts.append(f"stale: its worker stopped beating (killed?); run again as trial {rerun_as[t.number]}")
+            why = ("interrupted" if t.user_attrs.get("fail_reason", "").startswith("KeyboardInterrupt")
+                   else "stale: its worker stopped beating (killed?)")
+            parts.append(f"{why}; run again as trial {rerun_as[t.number]}")
         if history[t.number]:
             parts.append(f"re-run of stale trial {history[t.number][-1]}")
         notes[t.number] = "; ".join(p for p in parts if p)

@@ -97,12 +97,24 @@ def run_worker(study: optuna.Study, ctx: SweepContext, n_trials: int, log: Log, 
         waiting_logged = False
         try:
             study.optimize(objective, callbacks=callbacks, catch=(SurplusTrial,))
+        except KeyboardInterrupt:
+            _retry_interrupted(study, objective.current, log)
+            raise
         except ValueError:  # Optuna cannot tell a trial another worker has failed already
             if objective.lost is None:
                 raise
             log(f"sweep {ctx.task}: trial {objective.lost} was marked FAIL by another worker (its heartbeat looked "
                 "stale); its result is dropped. Raise --heartbeat if this machine is overloaded")
             objective.lost = None
+
+
+def _retry_interrupted(study: optuna.Study, number: int | None, log: Log) -> None:
+    """Queue the parameters of the trial an interrupt (SIGINT) failed again, as for a killed worker's stale trial."""
+    trial = next((t for t in study.get_trials(deepcopy=False) if t.number == number), None)
+    if trial is not None and trial.state == TrialState.FAIL:
+        stale_retry()(study, trial)
+        log(f"sweep study {study.study_name}: trial {trial.number} was interrupted; marked FAIL, its parameters are "
+            "queued to run again")
 
 
 def _log_trial(study: optuna.Study, ctx: SweepContext, trial: FrozenTrial, n_trials: int, log: Log) -> None:
