@@ -18,6 +18,7 @@ Two env modes:
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Literal
 
@@ -29,6 +30,24 @@ from genil.errors import GenilError, unknown_name
 ATARI_FRAME_SKIP = 4
 ATARI_FRAME_STACK = 4
 ATARI_SCREEN = 84
+
+
+MUJOCO_DEPRECATION = "'settotalmass' is deprecated"
+"""Gymnasium's v5 model files use a compiler attribute MuJoCo 3.3+ deprecates; its warning, four lines on stderr
+at every env built, would come before (and split) any one-line error."""
+
+
+def _mujoco_warning(message: str) -> None:
+    if MUJOCO_DEPRECATION not in message:
+        print(f"WARNING: {message}", file=sys.stderr, flush=True)  # as MuJoCo's own handler prints it
+
+
+def _make_mujoco(env_id: str, **kwargs) -> gym.Env:
+    """``gym.make(env_id)`` with MuJoCo's warnings routed through :func:`_mujoco_warning` (the deprecation dropped)."""
+    import mujoco
+
+    mujoco.set_mju_user_warning(_mujoco_warning)
+    return gym.make(env_id, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -55,7 +74,7 @@ class Task:
     def observation_shape(self) -> tuple[int, ...]:
         if self.domain == "atari":
             return (ATARI_SCREEN, ATARI_SCREEN, ATARI_FRAME_STACK)
-        env = gym.make(self.env_id)
+        env = _make_mujoco(self.env_id)
         shape = env.observation_space.shape
         env.close()
         return tuple(shape)
@@ -73,7 +92,7 @@ class Task:
     def make_env(self, *, training: bool = False, max_episode_steps: int | None = None) -> gym.Env:
         """One unstacked env (Atari frames are (84, 84, 1)); stacking is done by the VecEnv."""
         if self.domain == "mujoco":
-            env = gym.make(self.env_id, max_episode_steps=max_episode_steps)
+            env = _make_mujoco(self.env_id, max_episode_steps=max_episode_steps)
         else:
             import ale_py
             from stable_baselines3.common.atari_wrappers import AtariWrapper
