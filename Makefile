@@ -23,6 +23,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 ## The main job on its embedded default: the smoke preset on HalfCheetah, every method, end to end.
+## Its tables and leaderboard go to results/$(PRESET)/ (results/smoke/ is git-ignored: the checkout stays clean).
 smoke: $(STAMP)
 	$(PY) -m genil grid --tasks $(TASK) $(if $(strip $(METHODS)),--methods $(METHODS)) --seeds $(SEEDS) --preset $(PRESET) --stage all
 	$(PY) -m genil leaderboard --preset $(PRESET)

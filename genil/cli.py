@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     _common(grid)
     grid.set_defaults(func=cmd_grid)
 
-    board = sub.add_parser("leaderboard", help="regenerate results/LEADERBOARD.md from the tidy tables")
+    board = sub.add_parser("leaderboard", help="regenerate results/<preset>/LEADERBOARD.md from that preset's tidy tables")
     board.add_argument("--bootstrap-seed", type=int, default=0)
     _unit(board)
     _view(board)

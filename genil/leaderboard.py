@@ -1,4 +1,8 @@
-"""The leaderboard: ``results/LEADERBOARD.md``, one section per preset, regenerated whole from the tidy tables.
+"""The leaderboard: ``results/<preset>/LEADERBOARD.md``, one file per preset, regenerated whole from its tidy tables.
+
+One file per preset, beside the tables it is made from, so that regenerating one preset's leaderboard
+(``make smoke`` does it for ``smoke``) never rewrites another's, and the command in its header
+regenerates the file exactly as it is.
 
 Statistical units and the calibrated score are described in :mod:`genil.reports`.
 
@@ -37,12 +41,11 @@ from genil.reports import (
     mean_extrapolation,
     natural_key,
     order_methods,
-    order_presets,
     order_tasks,
     provenance,
     unit_means,
 )
-from genil.results import RUNS_FILE, load_runs, table_path
+from genil.results import load_runs, table_path
 from genil.seeding import make_rng
 from genil.significance import AGGREGATE
 from genil.stats import bootstrap_ci, iqm, stratified_bootstrap_ci
@@ -54,11 +57,6 @@ LEADERBOARD_FILE = "LEADERBOARD.md"
 def _iqm(x: np.ndarray) -> float:
     """IQM of ``x``; NaN when it is empty or holds a NaN (e.g. a missing calibration row)."""
     return float(iqm(x)) if x.size and np.isfinite(x).all() else np.nan
-
-
-def _presets(results_dir: Path, preset: str) -> list[str]:
-    found = [p.parent.name for p in Path(results_dir).glob(f"*/{RUNS_FILE}")]
-    return order_presets({*found, preset})
 
 
 def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, calibrated: pd.DataFrame,
@@ -150,12 +148,14 @@ def _preset_section(results_dir: Path, preset: str, seed: int, unit: str) -> str
     return "\n".join(lines)
 
 
-def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: str = "run") -> str:
-    """Regenerate ``results_dir/LEADERBOARD.md``, one section per preset present; returns its text.
+def leaderboard_path(results_dir: Path, preset: str) -> Path:
+    return Path(results_dir) / preset / LEADERBOARD_FILE
 
-    ``preset`` must have results (else :class:`DataError`); the other presets
-    found under ``results_dir`` are regenerated beside it so that one run of
-    the command never drops another preset's section. ``seed`` seeds every
+
+def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: str = "run") -> str:
+    """Regenerate ``results_dir/<preset>/LEADERBOARD.md`` from that preset's tables; returns its text.
+
+    ``preset`` must have results (else :class:`DataError`). ``seed`` seeds every
     bootstrap; ``unit`` is ``run`` or ``demonstrator`` (see the module docstring).
     """
     load_runs(results_dir, preset, variant=None)  # the requested preset must exist
@@ -185,7 +185,6 @@ def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: st
         "none at all, or runs made before these metrics existed).",
         "",
     ]
-    text = "\n".join(header) + "\n" + "\n".join(_preset_section(results_dir, p, seed, unit)
-                                                for p in _presets(results_dir, preset))
-    write_text(Path(results_dir) / LEADERBOARD_FILE, text)
+    text = "\n".join(header) + "\n" + _preset_section(results_dir, preset, seed, unit)
+    write_text(leaderboard_path(results_dir, preset), text)
     return text

@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from genil.errors import DataError
-from genil.registry import CALIBRATION, PRESETS, REGISTRY
+from genil.registry import CALIBRATION, REGISTRY
 from genil.results import describe_available, load_runs, table_path
 from genil.significance import AGGREGATE, compare_by_task
 from genil.store import write_text
@@ -64,11 +64,6 @@ def _ordered(names: Iterable[str], order: Sequence[str]) -> list[str]:
 def order_tasks(names: Iterable[str]) -> list[str]:
     """Tasks in the registry's order (MuJoCo first, as in the paper's Table 1)."""
     return _ordered(names, list(TASKS))
-
-
-def order_presets(names: Iterable[str]) -> list[str]:
-    """Presets from the smallest to the largest (smoke, small, paper), then any others."""
-    return _ordered(names, PRESETS)
 
 
 def order_methods(names: Iterable[str]) -> list[str]:

@@ -50,20 +50,13 @@ def regenerated(tmp_path_factory):
 
 
 @pytest.mark.parametrize("regenerated_path, committed_path", [
-    ("results/LEADERBOARD.md", "results/LEADERBOARD.md"),
+    ("results/small/LEADERBOARD.md", "results/small/LEADERBOARD.md"),
     *[(_comparison_file(b, m), _comparison_file(b, m)) for b, m in COMPARISONS],
     ("figures/table1_small.md", "paper_figures/small/table1_small.md"),
 ])
 def test_committed_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
     ours, committed = (regenerated / regenerated_path).read_text(), (ROOT / committed_path).read_text()
-    if committed_path.endswith("LEADERBOARD.md"):
-        # One section per preset present: `make smoke` adds a smoke section locally; compare this preset's.
-        ours, committed = _preset_section(ours), _preset_section(committed)
     assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
-
-
-def _preset_section(leaderboard: str) -> str:
-    return leaderboard.split(f"## Preset `{PRESET}`")[1].split("\n## Preset ")[0]
 
 
 def test_readme_results_table_quotes_table1(regenerated):

@@ -24,7 +24,7 @@ def section(text: str, heading: str) -> str:
 def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> None:
     results = smoke_results.results_dir
     assert main(["leaderboard", "--preset", "smoke", "--results-dir", str(results)]) == 0
-    text = (results / "LEADERBOARD.md").read_text()
+    text = (results / "smoke" / "LEADERBOARD.md").read_text()
     assert capsys.readouterr().out.strip() == text.strip()
     assert "## Preset `smoke`" in text and "seeds 0, 1; 8 runs" in text
     runs = pd.read_parquet(results / "smoke" / "runs.parquet")
