@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import regression_guard as guard
+from test_imports import write_folder
 from test_reliability import TASK, workspace
 
 from ablations import sweep
@@ -28,6 +29,7 @@ from genil.cli import main
 from genil.config import preset, with_overrides
 from genil.data import DemoSet, StateOnlyDemos, Trajectory
 from genil.errors import GenilError
+from genil.imports import import_demos, imported_dir
 from genil.methods import GenIL
 from genil.progress import make_log
 from genil.results import RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
@@ -154,6 +156,37 @@ def _inverting_horizon(store: Path) -> None:
     demos = DemoSet(TASK, (_trajectory([10.0] * 5 + [0.0] * 95, 8), _trajectory([1.0] * 100, 36),
                            _trajectory([0.5] * 100, 0)), bad=0, good=1, unseen=(2,))
     check_horizon(demos, 10)
+
+
+def _import_folder(edit: Callable[[Path, dict], None]) -> Callable[[Path], None]:
+    """Import a folder of the fixture's episodes as set ``probe``, with ``edit(folder, manifest)`` applied first."""
+    def attempt(store: Path) -> None:
+        folder = write_folder(store / "inputs" / "episodes", DemoSet.load(guard.fixture_path(TASK)), 3)
+        manifest = json.loads((folder / "manifest.json").read_text())
+        edit(folder, manifest)
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        import_demos(TASK, str(folder), "probe", store / "cache")
+
+    return attempt
+
+
+def _complex_observations(folder: Path, manifest: dict) -> None:
+    path = folder / manifest["episodes"][0]["file"]
+    with np.load(path) as archive:
+        arrays = dict(archive)
+    np.savez(path, **{**arrays, "observations": arrays["observations"].astype(np.complex64)})
+
+
+def _copied_episode(folder: Path, manifest: dict) -> None:
+    """The third episode again, under another file name and another (checkpoint, episode)."""
+    shutil.copyfile(folder / manifest["episodes"][2]["file"], folder / "copy.npz")
+    manifest["episodes"].append({**manifest["episodes"][2], "file": "copy.npz", "episode": 99})
+
+
+def _truncated_import(store: Path) -> None:
+    _import_folder(lambda folder, manifest: None)(store)
+    path = imported_dir(store / "cache", TASK, "probe") / "demos.npz"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
 def _genil(argv: list[str], cache: str, results: str) -> int:
@@ -300,6 +333,21 @@ BAD_INPUTS = [
              r"index may appear once", api=_demo_file(lambda h, a: h.update(unseen=[2, 3, 3]))),
     BadInput("duplicate rows in runs.parquet", r"runs\.parquet has 4 rows that share a key .*drop_duplicates",
              cli=["leaderboard", "--preset", "smoke"], setup=_rewrite_table(lambda t: pd.concat([t, t.head(2)]))),
+    # Faults an outside probe found (now refused, nothing changed):
+    BadInput("LEADERBOARD.md is a directory", r"results/smoke/LEADERBOARD\.md is a directory, so the file cannot be "
+             r"written there; move it away", cli=["leaderboard", "--preset", "smoke"],
+             setup=lambda store: _into_directory(store / "results" / "smoke" / "LEADERBOARD.md")),
+    BadInput("imported checkpoint beyond int64", r"manifest\.json episode 2: checkpoint 10{30} is out of range; it must "
+             r"be an integer in -1\.\.9223372036854775807",
+             api=_import_folder(lambda folder, manifest: manifest["episodes"][2].update(checkpoint=10**30))),
+    BadInput("imported complex64 observations", r"ck\d+_ep\d+\.npz: observations must be a real numeric \(integer or "
+             r"float\) array, got an array of dtype complex64", api=_import_folder(_complex_observations)),
+    BadInput("the same episode imported under two file names", r"copy\.npz and ck\d+_ep\d+\.npz hold the same episode "
+             r"\(identical observations, actions and rewards\); copies would be scored as different trajectories",
+             api=_import_folder(_copied_episode)),
+    BadInput("a truncated imported demos.npz", r"imported/probe/demos\.npz is truncated or corrupt .*import it again with "
+             r"`python -m genil demos import --task halfcheetah --from PATH --name probe --replace`",
+             cli=[*TREX, "--demos", "probe"], setup=_truncated_import),
     # Data that was lost (now refused, nothing overwritten):
     BadInput("runs.csv present but runs.parquet missing", r"runs\.parquet is missing but its CSV view runs\.csv is there",
              cli=TREX, setup=lambda store: _runs(store).unlink()),
