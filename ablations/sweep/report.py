@@ -32,17 +32,21 @@ def _notes(trials: Sequence[FrozenTrial]) -> dict[int, str]:
     with optuna_experimental():
         history = {t.number: optuna.storages.RetryHeartbeatStaleTrialCallback.retry_history(t) for t in trials}
     rerun_as = {h[-1]: number for number, h in history.items() if h}
+    interrupted = {t.number for t in trials if t.state == TrialState.FAIL
+                   and t.user_attrs.get("fail_reason", "").startswith("KeyboardInterrupt")}
     notes = {}
     for t in trials:
-        parts = [t.user_attrs.get("pruned_reason") or t.user_attrs.get("fail_reason") or ""]
+        # A re-run inherits its original's user attributes: its fail_reason is not its own.
+        parts = [t.user_attrs.get("pruned_reason") or (t.user_attrs.get("fail_reason") if t.state == TrialState.FAIL
+                                                       else "") or ""]
         if t.state == TrialState.FAIL and t.user_attrs.get("surplus"):
             parts = ["surplus: the trial limit was reached by other workers; never run"]
         if t.number in rerun_as:
-            why = ("interrupted" if t.user_attrs.get("fail_reason", "").startswith("KeyboardInterrupt")
-                   else "stale: its worker stopped beating (killed?)")
+            why = "interrupted" if t.number in interrupted else "stale: its worker stopped beating (killed?)"
             parts.append(f"{why}; run again as trial {rerun_as[t.number]}")
         if history[t.number]:
-            parts.append(f"re-run of stale trial {history[t.number][-1]}")
+            original = history[t.number][-1]
+            parts.append(f"re-run of {'interrupted' if original in interrupted else 'stale'} trial {original}")
         notes[t.number] = "; ".join(p for p in parts if p)
     return notes
 
