@@ -42,23 +42,27 @@ class Postgres:
 
 @pytest.fixture(scope="session")
 def postgres():
-    """A real PostgreSQL 16 (pgserver) in a temporary directory, stopped and deleted at the session's end.
+    """A real PostgreSQL 16 (pgserver) in a temporary directory, stopped and deleted at the session's end,
+    also when the test run is killed (a watchdog process: ``tests/postgres_server.py``).
 
     The PostgreSQL tests are part of the default suite: a server that cannot start fails them with the
     reason, it never skips them.
     """
-    from genil import db
+    from postgres_server import start_watched
+
     from genil.errors import GenilError
 
     # Not under pytest's temporary tree: that is kept private (0700) to the user, and when run as root
     # the server runs as user pgserver, which must reach its data directory.
     directory = Path(tempfile.mkdtemp(prefix="genil-postgres-")) / "data"
     try:
-        server = db.start(directory, cleanup_mode="delete")
+        server, watchdog = start_watched(directory)
     except GenilError as error:
         pytest.fail(f"the PostgreSQL tests need an embedded server (pip install -e '.[dev]'): {error}", pytrace=False)
     yield Postgres(server, directory)
     server.cleanup()
+    watchdog.terminate()
+    watchdog.wait()
     shutil.rmtree(directory.parent, ignore_errors=True)
 
 

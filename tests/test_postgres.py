@@ -9,9 +9,12 @@ finishes from a cache warmed by another test.
 
 from __future__ import annotations
 
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import time
 from pathlib import Path
 
 import optuna
@@ -22,6 +25,7 @@ from optuna.trial import TrialState
 from test_sweep import FAST, ROOT, STUDY, _env, _fake_context, _fake_score, _finished, _worker, kill_mid_trial
 
 from ablations import sweep
+from genil import db
 from genil.cli import main as genil_main
 from genil.errors import GenilError
 from genil.grid import GridOptions, expand, run_grid
@@ -200,3 +204,65 @@ def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, t
     assert genil_main(other) == 2
     assert "holds another grid" in capsys.readouterr().err
     assert len(_study(url, "grid").trials) == len(study.trials)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+def test_the_embedded_server_of_a_killed_test_run_is_stopped(tmp_path):
+    """What the session's ``postgres`` fixture does, in a process SIGKILLed as a timed-out test run would be."""
+    directory = Path(tempfile.mkdtemp(prefix="genil-postgres-")) / "data"
+    session = ("import sys, time; from pathlib import Path; import postgres_server; "
+               "postgres_server.start_watched(Path(sys.argv[1])); print('up', flush=True); time.sleep(600)")
+    run = subprocess.Popen([sys.executable, "-c", session, str(directory)], cwd=ROOT / "tests", env=_env(),
+                           stdout=subprocess.PIPE, text=True)
+    try:
+        assert run.stdout.readline().strip() == "up"
+        server = int((directory / "postmaster.pid").read_text().split()[0])
+        assert _alive(server)
+    finally:
+        run.kill()
+        run.wait()
+    deadline = time.monotonic() + 60
+    while (_alive(server) or directory.parent.exists()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    stopped, deleted = not _alive(server), not directory.parent.exists()
+    if not stopped:  # the failure below must not leave a server behind either
+        db.stop(directory)
+    shutil.rmtree(directory.parent, ignore_errors=True)
+    assert stopped, "the PostgreSQL server outlived the killed test run"
+    assert deleted, "its data directory was left behind"
+
+
+def _completed(url: str) -> list:
+    try:
+        return _study(url).get_trials(states=(TrialState.COMPLETE,))
+    except KeyError:  # not created yet
+        return []
+
+
+def test_a_lost_database_is_one_line_without_thread_tracebacks(postgres, run_cache, tmp_path):
+    """`genil db stop` mid-sweep: the worker's stderr is the one documented line (Optuna's heartbeat thread,
+    which meets the loss first, ends quietly)."""
+    url = postgres.database("sweep_lost")
+    command = _worker(run_cache, tmp_path / "results", "--trials", "20", "--seeds", "2", "--heldout-seeds", "0",
+                      "--heartbeat", "1", "--storage", url, "--quiet")
+    worker = _spawn(command, tmp_path / "worker.log")
+    try:
+        deadline = time.monotonic() + 120
+        while not _completed(url):
+            assert worker.poll() is None and time.monotonic() < deadline, worker.log.read_text()[-2000:]
+            time.sleep(0.2)
+        time.sleep(1.5)  # mid-trial, with heartbeats in flight
+        postgres.stop()
+        assert worker.wait(timeout=120) == 2
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+        postgres.start()
+    err = worker.log.read_text()
+    assert err.count("\n") == 1 and err.startswith("error: lost the connection to the Optuna storage"), err
