@@ -162,8 +162,6 @@ def fit_or_load(run: RunContext, demo_set: DemoSet, log: Log) -> tuple[Learned, 
     return learned, False
 
 
-
-
 def extrapolation_stage(run: RunContext, learned: Learned, demo_set: DemoSet, log: Log) -> dict | None:
     """Learned vs true return on the demos and the unseen trajectories (reward methods only)."""
     if not isinstance(learned, LearnedReward):

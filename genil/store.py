@@ -44,7 +44,7 @@ def write_failure(error: BaseException) -> str | None:
 
 def cannot_write(path: Path, reason: str) -> GenilError:
     return GenilError(f"cannot write {path}: {reason}; free space there or choose another directory, then run the "
-                      "command again (nothing stored was changed)")
+                      f"command again ({Path(path).name} was left as it was)")
 
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
