@@ -1,6 +1,8 @@
 """LITERATURE VALUES: Table 1 of the GenIL paper, as published (not measured by this harness).
 
-Copied digit for digit from ``paper/genil-paper.tex`` (table ``table_pp``):
+Copied digit for digit from the paper's LaTeX source (table ``table_pp``; the
+table is committed verbatim, with its citation, as ``tests/data/paper_table1.tex``,
+and ``tests/test_paper_figures.py`` checks these values against it):
 true return of the learned policies, average and standard deviation over
 "20 trials with different random seeds" (five PPO models per trial). They are
 printed only in a separate, labelled block next to the measured Table 1,

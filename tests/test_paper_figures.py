@@ -16,7 +16,8 @@ from genil.results import RUN_COLUMNS, RUN_KEY, load_points, load_runs, table_pa
 from paper_figures import figure3, figure4, literature
 from paper_figures.__main__ import main
 
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "genil-paper.tex"
+PAPER_TABLE1 = Path(__file__).resolve().parent / "data" / "paper_table1.tex"
+"""The paper's Table 1, verbatim from its LaTeX source, with the citation (committed: checked on every clone)."""
 
 
 def assert_image_pair(stem: Path) -> None:
@@ -99,13 +100,18 @@ def test_table1_on_several_tasks(synthetic_results, tmp_path, markdown_tables) -
     assert tex.split(r"\bottomrule")[0].count(r"\midrule") == 2  # header rule + MuJoCo/Atari split
 
 
-@pytest.mark.skipif(not PAPER.is_file(), reason="the paper's source is not beside this checkout")
 def test_literature_values_match_the_paper() -> None:
-    source = PAPER.read_text()
+    source = PAPER_TABLE1.read_text()
+    assert "Genetic Imitation Learning by Reward Extrapolation" in source and r"\label{table_pp}" in source
+    header = next(line for line in source.splitlines() if line.startswith(r"\multicolumn{1}{c}{} &"))
+    assert re.findall(r"\\textbf\{([^}]*)\}", header) == ["GenIL", "T-REX", "D-REX", "BC"]
+    rows = {}
+    for line in source.splitlines():
+        if match := re.match(r"\\textbf\{(\w+)\} &", line):
+            rows[match.group(1).lower()] = [float(x) for x in re.findall(r"-?\d+\.\d", line)]
+    assert set(rows) == set(literature.TABLE1) == {"halfcheetah", "hopper", "beamrider", "breakout", "spaceinvaders"}
     for task, row in literature.TABLE1.items():
-        line = next(t for t in source.splitlines() if t.lower().startswith(rf"\textbf{{{task}}}"))
-        numbers = [float(x) for x in re.findall(r"-?\d+\.\d", line)]
-        assert numbers == [v for m in ("genil", "trex", "drex", "bc") for v in row[m]], task
+        assert rows[task] == [v for m in ("genil", "trex", "drex", "bc") for v in row[m]], task
 
 
 @pytest.mark.parametrize(
