@@ -21,7 +21,8 @@ pairs. This is repeated on 5 synthetic data sets (seeds); the quality one
 naive epoch reaches varies a lot between them, and so does the ratio.
 
 The median ratio of (a)'s epoch time to (b)'s time to that quality is printed
-and stored in ``benchmark.extra_info`` (per seed too), in wall seconds and in process CPU seconds
+(target >= 3, ``meets_target``; ``GENIL_BENCH_STRICT=1`` fails below it, off by
+default because of machine load) and stored in ``benchmark.extra_info`` (per seed too), in wall seconds and in process CPU seconds
 (the latter is less disturbed by other jobs on a shared machine; the load
 average is recorded too). (b) is also run in the other precision (bf16
 autocast when the default is float32), which is ~3.5x faster per step on CPUs
@@ -53,6 +54,8 @@ NAIVE_LEARNING_RATE = 1e-4
 TOLERANCE = 0.02
 SEED = 0
 SEEDS = (0, 1, 2, 3, 4)
+TARGET_RATIO = 3.0
+"""Median time-to-equal-quality ratio below which ``GENIL_BENCH_STRICT=1`` fails the benchmark."""
 
 
 def _rollout(rng: np.random.Generator, u: np.ndarray, skill: float) -> np.ndarray:
@@ -215,14 +218,17 @@ def test_time_to_equal_quality(benchmark):
         "torch_threads": torch.get_num_threads(),
         "load_average_before_after": (round(load_before, 2), round(os.getloadavg()[0], 2)),
     }
+    info["target_ratio"] = TARGET_RATIO
+    info["meets_target"] = info["time_to_equal_quality_ratio"] >= TARGET_RATIO
     benchmark.extra_info.update(info)
     print("\nreward time to equal quality (median over seeds):", {k: v for k, v in info.items() if k != "per_seed"})
     for row in rows:
         print("  ", row)
     assert all(np.isfinite(r["fast_seconds"]) for r in rows), f"the fast trainer never reached the target: {rows}"
-    # a loose guard against regressions: wall times on a shared CPU are noisy, and the
-    # ratio depends on how good the naive loop's one epoch happens to be
-    assert info["time_to_equal_quality_ratio"] >= 3, info
+    # A loose guard against regressions, behind the strict switch like the other speed targets: wall times on
+    # a shared CPU are noisy, and the ratio depends on how good the naive loop's one epoch happens to be.
+    if os.environ.get("GENIL_BENCH_STRICT"):
+        assert info["meets_target"], info
 
 
 def test_one_fast_epoch(benchmark, world):
