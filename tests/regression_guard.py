@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import shutil
 import tempfile
 import tomllib
@@ -26,6 +27,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from unittest import mock
+
+import numpy as np
 
 from genil.config import preset
 from genil.demos import demos_dir, demos_key
@@ -140,6 +143,29 @@ def measure(task: str, method: str, seed: int, workdir: Path | None = None, over
 # ----------------------------------------------------------------------------- floors
 
 
+#: The metrics the guard considers per task. Hopper adds the length-controlled Spearman: there a better
+#: policy also survives longer, so plain correlations reward any positive per-step reward (README,
+#: "Length confound"); on HalfCheetah every episode lasts 1000 steps and it equals Spearman. Each one
+#: gets a floor only where a sabotage proves the floor (:func:`proving_sabotages`); the floors file lists
+#: the others under ``[dropped]`` with the values that show why.
+GUARDED_METRICS = {
+    "halfcheetah": ("spearman", "kendall", HELDOUT_ACCURACY),
+    "hopper": ("spearman", "kendall", "partial_spearman_length", HELDOUT_ACCURACY),
+}
+
+
+def learned_reward_methods() -> list[str]:
+    """The registry's ranked methods that learn a reward (a ``reward`` config section): the guarded methods."""
+    from genil.registry import method_class, method_names
+
+    return [name for name in method_names() if "reward" in method_class(name).sections]
+
+
+def guarded_pairs() -> list[tuple[str, str]]:
+    """Every (task, method) the guard must cover: each committed fixture x each learned-reward method."""
+    return [(task, method) for task in manifest()["fixtures"] for method in learned_reward_methods()]
+
+
 def load_floors(path: Path = FLOORS) -> dict:
     with open(path, "rb") as handle:
         return tomllib.load(handle)
@@ -148,6 +174,29 @@ def load_floors(path: Path = FLOORS) -> dict:
 def floor_entries(floors: dict) -> list[tuple[str, str]]:
     """(task, method) pairs that have floors, in file order."""
     return [(task, method) for task, methods in floors.get("floors", {}).items() for method in methods]
+
+
+def floor_of(values: list[float], k: float, min_margin: float) -> dict:
+    """Floor and spread of one metric over seeds: ``floor = min(mean - margin, lowest value)``, rounded down to 3 decimals.
+
+    ``margin = max(k * sd, min_margin)`` (sample sd, ddof=1) is also the gap a sabotage must open
+    below the floor to prove it. The lowest value bounds the floor because with many seeds one can
+    lie more than k sd below the mean (up to (n-1)/sqrt(n) sd): a seed that was measured must pass. ``values``: (n_seeds,) the metric at seeds 0..n-1, kept unrounded so
+    that the floor can be recomputed exactly from the file.
+    """
+    array = np.asarray(values, dtype=np.float64)
+    mean = float(array.mean())
+    sd = float(array.std(ddof=1)) if len(array) > 1 else 0.0
+    margin = max(k * sd, min_margin)
+    floor = max(-1.0, math.floor(min(mean - margin, float(array.min())) * 1000) / 1000)
+    return {"floor": floor, "mean": round(mean, 4), "sd": round(sd, 4), "margin": round(margin, 4),
+            "min": round(float(array.min()), 4), "values": [float(v) for v in array]}
+
+
+def proving_sabotages(fields: dict) -> list[str]:
+    """The sabotages whose recorded value lies at least ``margin`` below the floor (NaN never proves)."""
+    return [name for name in SABOTAGES
+            if fields.get(f"sabotaged_{name}", math.nan) <= fields["floor"] - fields["margin"] + 1e-9]
 
 
 @dataclass(frozen=True)
@@ -206,8 +255,6 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
     from labels that carry no (T-REX: inverted) information. Trajectory i gets
     the constant per-step rank of trajectory ``perm[i]``, a derangement.
     """
-    import numpy as np
-
     import genil.methods
     from genil.ranking import RankedSet, RankedTrajectory
 
@@ -246,4 +293,23 @@ def zero_learning_rate() -> Iterator[None]:
         yield
 
 
-SABOTAGES = {"shuffled_ranks": shuffled_ranks, "zero_learning_rate": zero_learning_rate}
+@contextlib.contextmanager
+def flipped_labels() -> Iterator[None]:
+    """Sabotage: the training loss reads every pair's label inverted (the better snippet taken as the worse).
+
+    Patches the T-REX loss the reward trainer calls (``genil.reward.engine.trex_loss``)
+    to score ``1 - labels``: the learner fits the reverse order, while the held-out
+    pair accuracy is still scored against the true labels. A sign slip in the loss.
+    """
+    import genil.reward.engine as engine
+
+    original = engine.trex_loss
+
+    def loss(returns, labels):
+        return original(returns, 1 - labels)
+
+    with mock.patch.object(engine, "trex_loss", loss):
+        yield
+
+
+SABOTAGES = {"flipped_labels": flipped_labels, "shuffled_ranks": shuffled_ranks, "zero_learning_rate": zero_learning_rate}
