@@ -48,5 +48,8 @@ def test_a_field_off_its_kind_or_bounds_is_named_with_one_wording(changes, messa
 
 
 def test_values_within_bounds_pass_including_numpy_scalars_and_none():
-    Example(count=np.int64(5), rate=1.0, fraction=0.0, cap=None, levels=(0.0,), mode="b", scaling="y", free=-3)
-    Example(cap=2)
+    """Values at the inclusive bounds, numpy scalars and None are accepted and kept as given."""
+    given = dict(count=np.int64(5), rate=1.0, fraction=0.0, cap=None, levels=(0.0,), mode="b", scaling="y", free=-3)
+    example = Example(**given)
+    assert {name: getattr(example, name) for name in given} == given
+    assert type(example.count) is np.int64 and Example(cap=2).cap == 2

@@ -19,8 +19,15 @@ from paper_figures.__main__ import main as figures_main
 ROOT = Path(__file__).resolve().parent.parent
 PRESET = "small"
 
-pytestmark = pytest.mark.skipif(not (ROOT / "results" / PRESET / "runs.parquet").is_file(),
-                                reason="no committed reference results")
+TABLE = ROOT / "results" / PRESET / "runs.parquet"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def committed_table():
+    """Every test here reads the committed tidy table: one missing fails them all, with the fix."""
+    if not TABLE.is_file():
+        pytest.fail(f"the committed reference table {TABLE.relative_to(ROOT)} is missing; restore it with "
+                    f"`git checkout -- {TABLE.relative_to(ROOT)}`", pytrace=False)
 
 
 COMPARISONS = [("trex", metric) for metric in ("normalized_score", "return_mean", "spearman", "spearman_above_good",

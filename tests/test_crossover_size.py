@@ -37,9 +37,13 @@ def test_rows_and_figure(smoke_results) -> None:
 
 def test_rerun_is_cached(smoke_results, capsys) -> None:
     runs_dir = smoke_results.cache_dir / "runs" / "smoke" / "halfcheetah" / "genil"
-    stamps = {p: p.stat().st_mtime_ns for p in runs_dir.glob("*/*.json") if p.name != "environment.json" and p.name != "config.json"}
     table = smoke_results.results_dir / "smoke" / "runs.parquet"
     before = pd.read_parquet(table)
+    cells = before.loc[before["variant"].str.startswith("genetic.crossover_step="), ["demonstrator", "seed", "config_hash"]]
+    directories = {runs_dir / f"demo{d}-seed{s}-{key}" for d, s, key in cells.drop_duplicates().itertuples(index=False)}
+    assert len(directories) == 4  # steps 3 and 9 x seeds 0-1 (step 9: the default's cells)
+    stamps = {directory / name: (directory / name).stat().st_mtime_ns for directory in directories
+              for name in ("fit.json", "reward.pt", "extrapolation.json", "policy_0.json", "policy_1.json")}
     assert crossover_size.main(smoke_results.crossover_argv) == 0
     out = capsys.readouterr().out
     assert "mean_model_std" in out and out.strip().splitlines()[-1].startswith("Figure 4: python -m paper_figures figure4")

@@ -188,7 +188,9 @@ def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, t
     study = _study(url, "grid")
     complete = sorted(t.user_attrs["cell"] for t in study.get_trials(states=(TrialState.COMPLETE,)))
     assert complete == sorted(spec.label() for spec in specs), "every cell exactly once"
-    for log in run_cache.glob("runs/smoke/halfcheetah/*/*/log.txt"):  # each cell executed by one worker only
+    logs = sorted(run_cache.glob("runs/smoke/halfcheetah/*/*/log.txt"))
+    assert len(logs) == len(specs), logs
+    for log in logs:  # each cell executed by one worker only
         assert log.read_text().count(": stage extrapolation, run directory") == 1, log
     got, expected = (read_table(table_path(d, "smoke")) for d in (results, tmp_path / "reference"))
     key = list(RUN_KEY)

@@ -159,7 +159,8 @@ def test_each_sabotage_trips_the_floors_it_proves(task, method, sabotage, tmp_pa
 
 
 def test_sabotages_do_what_they_say(tmp_path):
-    """Zero learning rate: the loss never moves; shuffled ranks: T-REX learns the inverted order."""
+    """Zero learning rate: the loss never moves; shuffled ranks: T-REX learns the inverted order; flipped labels:
+    the inverted order is learned while the held-out pairs are still scored against the true labels."""
     with guard.zero_learning_rate():
         guard.measure("halfcheetah", "trex", GUARD_SEED, tmp_path / "frozen")
     frozen = json.loads(next((tmp_path / "frozen").rglob("fit.json")).read_text())["training"]["records"]
@@ -167,3 +168,7 @@ def test_sabotages_do_what_they_say(tmp_path):
     with guard.shuffled_ranks():
         inverted = guard.measure("halfcheetah", "trex", GUARD_SEED, tmp_path / "shuffled")
     assert inverted["spearman"] < 0, "with two trajectories a derangement swaps them: the order is learned upside down"
+    with guard.flipped_labels():
+        flipped = guard.measure("halfcheetah", "trex", GUARD_SEED, tmp_path / "flipped")
+    assert flipped["spearman"] < 0 and flipped[guard.HELDOUT_ACCURACY] < 0.5
+    assert inverted[guard.HELDOUT_ACCURACY] > 0.5, "shuffled ranks also shuffle the held-out labels"

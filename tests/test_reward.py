@@ -335,11 +335,11 @@ def test_chunked_training_matches_one_pass(clusters):
 
 def test_callback_can_stop_training_early(clusters):
     ranked, pairs, _ = clusters
-    seen = []
+    seen, clock = [], {0: [], 1: []}
 
     def callback(progress):
         seen.append((progress.member, progress.step, progress.pairs_seen))
-        assert progress.train_seconds >= 0
+        clock[progress.member].append(progress.train_seconds)
         return progress.step == 2
 
     config = small_mlp_config(ensemble_size=2, epochs=2)
@@ -349,7 +349,11 @@ def test_callback_can_stop_training_early(clusters):
     assert seen == [(0, 1, 32), (0, 2, 64), (1, 1, 32), (1, 2, 64)]
     assert [r.steps for r in report.records] == [2, 2]
     assert len(model.members) == 2
-    assert 0.0 <= report.ensemble_heldout_acc <= 1.0
+    assert all(0 < times[0] <= times[1] for times in clock.values()), "each member's optimisation time so far"
+    # The ensemble's held-out accuracy is that of the whole model on the held-out split (the rng's first draw).
+    _, heldout = pairs.split(config.heldout_fraction, np.random.default_rng(0))
+    assert report.n_heldout_pairs == len(heldout) > 0
+    assert report.ensemble_heldout_acc == pytest.approx(pair_accuracy(model, ranked, heldout, 10**6))
 
 
 def test_training_rejects_mismatched_shapes(clusters):

@@ -63,7 +63,7 @@ def test_score_masks_cover_the_score_rows(name, top, bottom, tmp_path):
     mask = task.frame_mask()
     assert mask.shape == (84, 84)
     assert (mask[:top] == 0).all() and (mask[top:84 - bottom] == 1).all()
-    assert (mask[84 - bottom:] == 0).all() if bottom else True
+    assert (mask[84 - bottom:] == 0).all() and mask.sum() == (84 - top - bottom) * 84
     env = task.make_env()
     frame, _ = env.reset(seed=0)
     for _ in range(30):
