@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -17,6 +18,19 @@ from genil.demos import load_or_create_demos
 from genil.progress import make_log
 
 torch.set_num_threads(1)
+
+
+def pytest_collection_modifyitems(config, items):
+    """``GENIL_TEST_ORDER=reverse``: run the collected tests last to first.
+
+    No test may rely on one that ran before it (tests that damage a shared cache entry use
+    ``cache_copy``); running the suite in reverse shows it: ``GENIL_TEST_ORDER=reverse make test``.
+    """
+    order = os.environ.get("GENIL_TEST_ORDER", "")
+    if order == "reverse":
+        items.reverse()
+    elif order:
+        raise pytest.UsageError(f"GENIL_TEST_ORDER={order!r}: the one order it takes is 'reverse'")
 
 
 class Postgres:
@@ -66,6 +80,23 @@ def postgres():
 def cache_dir(tmp_path_factory):
     """A cache shared by the whole session, empty at its start."""
     return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture
+def cache_copy(cache_dir, tmp_path):
+    """``cache_copy(*entries)``: a private cache holding copies of these entries of the session cache.
+
+    ``entries`` are paths in ``cache_dir`` (absolute or relative). Tests that damage a cache entry damage
+    the copy, so the shared cache stays intact and the suite passes in any order.
+    """
+    def copy(*entries: Path) -> Path:
+        private = tmp_path / "private-cache"
+        for entry in entries:
+            relative = Path(entry).resolve().relative_to(Path(cache_dir).resolve())
+            shutil.copytree(cache_dir / relative, private / relative, dirs_exist_ok=True)
+        return private
+
+    return copy
 
 
 def _smoke_demos(task: str, cache_dir, demonstrator: int = 0):

@@ -31,13 +31,14 @@ def test_demos_are_cached_by_content(halfcheetah_demos, cache_dir):
     assert DemoSet.load(path).trajectories[0].episode_return == halfcheetah_demos.trajectories[0].episode_return
 
 
-def test_a_corrupt_cached_demo_file_is_moved_aside_and_rerecorded(halfcheetah_demos, cache_dir):
+def test_a_corrupt_cached_demo_file_is_moved_aside_and_rerecorded(halfcheetah_demos, cache_dir, cache_copy):
     config = preset("smoke", "halfcheetah")
-    path = demos_dir(cache_dir, get_task("halfcheetah"), config.demos, 0) / "demos.npz"
+    private = cache_copy(demos_dir(cache_dir, get_task("halfcheetah"), config.demos, 0))  # the shared entry stays whole
+    path = demos_dir(private, get_task("halfcheetah"), config.demos, 0) / "demos.npz"
     original = path.read_bytes()
     path.write_bytes(original[:1000])
     messages = []
-    demo_set, _ = load_or_create_demos(config, cache_dir, messages.append)
+    demo_set, _ = load_or_create_demos(config, private, messages.append)
     assert any("moved it to" in m for m in messages)
     assert list(path.parent.glob("demos.corrupt-*.npz")), "the corrupt file is kept for inspection, not deleted"
     # Checkpoints were cached, so only the rollouts were redone, and they reproduce the same demos.

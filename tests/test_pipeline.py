@@ -1,7 +1,6 @@
 """End-to-end runs at smoke size through the one evaluation path."""
 
 import json
-import shutil
 
 import numpy as np
 import pandas as pd
@@ -12,7 +11,7 @@ from stable_baselines3 import PPO
 from genil.config import preset
 from genil.curves import CURVE_COLUMNS, CURVES_FILE
 from genil.data import Demonstrations, StateOnlyDemos
-from genil.demos import load_or_create_demos
+from genil.demos import demos_dir, load_or_create_demos
 from genil.errors import GenilError
 from genil.grid import GridOptions, expand, run_grid
 from genil.methods import CALIBRATION, REGISTRY, get_method
@@ -25,6 +24,11 @@ from genil.seeding import child_seed, derive_seed, make_rng
 from genil.tasks import get_task
 
 METHODS = ("genil", "trex", "drex", "bc")
+
+
+def halfcheetah_demos_entry(cache_dir):
+    """The session cache's smoke HalfCheetah demo entry of demonstrator 0 (demos and demonstrator checkpoints)."""
+    return demos_dir(cache_dir, get_task("halfcheetah"), preset("smoke", "halfcheetah").demos, 0)
 
 
 @pytest.fixture(scope="module")
@@ -77,15 +81,17 @@ def test_extrapolation_rows_carry_the_beyond_demo_metrics_of_the_points(halfchee
                 (below.predicted_return < bad.predicted_return).mean())
 
 
-def test_extrapolation_stored_before_the_beyond_demo_metrics_is_recomputed(halfcheetah_results, cache_dir, tmp_path):
+def test_extrapolation_stored_before_the_beyond_demo_metrics_is_recomputed(halfcheetah_results, cache_dir, cache_copy,
+                                                                          tmp_path):
     _, results = halfcheetah_results
-    path = results["drex"].directory / "extrapolation.json"
+    private = cache_copy(halfcheetah_demos_entry(cache_dir), results["drex"].directory)
+    path = private / results["drex"].directory.relative_to(cache_dir) / "extrapolation.json"
     stored = json.loads(path.read_text())
     for key in BEYOND_DEMO_KEYS:
         del stored["metrics"][key]
     path.write_text(json.dumps(stored))
     again = execute(RunSpec("halfcheetah", "drex", 0, "smoke"), "extrapolation", results_dir=tmp_path,
-                    cache_dir=cache_dir, quiet=True)
+                    cache_dir=private, quiet=True)
     assert again.cached_stages == ["fit"]
     assert set(BEYOND_DEMO_KEYS) <= set(json.loads(path.read_text())["metrics"])
     expected = results["drex"].rows[results["drex"].rows.stage == "extrapolation"].reset_index(drop=True)
@@ -106,23 +112,24 @@ def test_second_identical_call_is_a_cache_hit(halfcheetah_results, cache_dir):
     pd.testing.assert_frame_equal(again.rows, results["genil"].rows)
     for name in ("config.json", "environment.json", "log.txt", "fit.json", "reward.pt", "extrapolation.json", "policy_0.json"):
         assert (again.directory / name).is_file(), name
-    assert PPO.load(again.directory / "ppo_0.zip").policy is not None
+    ppo = PPO.load(again.directory / "ppo_0.zip")
+    assert ppo.observation_space.shape == get_task("halfcheetah").observation_shape and ppo.num_timesteps > 0
 
 
-def test_same_seed_same_rows(halfcheetah_results, cache_dir, tmp_path):
+def test_same_seed_same_rows(halfcheetah_results, cache_dir, cache_copy, tmp_path):
     results_dir, results = halfcheetah_results
     first = results["trex"]
-    shutil.rmtree(first.directory)  # forget the run (demos stay cached): it is recomputed from scratch
-    again = execute(RunSpec("halfcheetah", "trex", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    private = cache_copy(halfcheetah_demos_entry(cache_dir))  # the demos only: the run is recomputed from scratch
+    again = execute(RunSpec("halfcheetah", "trex", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=private, quiet=True)
     assert again.cached_stages == []
     pd.testing.assert_frame_equal(again.rows, first.rows)
 
 
-def test_a_killed_run_resumes_from_the_missing_stage(halfcheetah_results, cache_dir, tmp_path):
+def test_a_killed_run_resumes_from_the_missing_stage(halfcheetah_results, cache_dir, cache_copy, tmp_path):
     _, results = halfcheetah_results
-    directory = results["genil"].directory
-    (directory / "policy_1.json").unlink()  # as if killed while training PPO model 1
-    resumed = execute(RunSpec("halfcheetah", "genil", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    private = cache_copy(halfcheetah_demos_entry(cache_dir), results["genil"].directory)
+    (private / results["genil"].directory.relative_to(cache_dir) / "policy_1.json").unlink()  # killed in PPO model 1
+    resumed = execute(RunSpec("halfcheetah", "genil", 0, "smoke"), "all", results_dir=tmp_path, cache_dir=private, quiet=True)
     pd.testing.assert_frame_equal(resumed.rows, results["genil"].rows)
 
 
