@@ -258,24 +258,34 @@ def test_sigkill_while_writing_a_results_table_keeps_a_readable_table(tmp_path):
 
 
 @pytest.mark.slow
-def test_sigkill_during_demonstrator_training_then_rerun_reproduces_the_committed_fixture(tmp_path):
-    """Also proves the fixture is regenerable: the resumed `demos` command records the same arrays."""
-    argv = ["demos", "--task", TASK, "--preset", "smoke", "--demo-seeds", str(guard.DEMONSTRATORS[TASK]),
-            "--cache-dir", str(tmp_path / "cache"), "--results-dir", str(tmp_path / "results"), "--quiet"]
-    checkpoints = tmp_path / "cache" / "demos" / TASK
-    process = spawn(argv, tmp_path / "proc")
+def test_sigkill_during_demonstrator_training_then_rerun_equals_an_uninterrupted_recording(tmp_path):
+    """The resumed `demos` command records the same arrays as one never interrupted, run beside it on this CPU.
+
+    (Bit-for-bit only within one machine: the committed fixture, recorded elsewhere, is compared by its
+    structure; its arrays are compared by ``tests/refresh_floors.py --regenerate-fixtures``.)
+    """
+    def argv(cache: Path) -> list[str]:
+        return ["demos", "--task", TASK, "--preset", "smoke", "--demo-seeds", str(guard.DEMONSTRATORS[TASK]),
+                "--cache-dir", str(cache), "--results-dir", str(cache.parent / "results"), "--quiet"]
+
+    checkpoints = tmp_path / "killed" / "cache" / "demos" / TASK
+    process = spawn(argv(tmp_path / "killed" / "cache"), tmp_path / "proc")
     kill_when(process, lambda: len(list(checkpoints.glob("*/checkpoints/update_*.zip"))) >= 3,
               "three demonstrator checkpoints saved", timeout=600)
     assert not list(checkpoints.glob("*/demos.npz"))
-    finish((argv, tmp_path / "rerun"))
+    finish((argv(tmp_path / "killed" / "cache"), tmp_path / "rerun"),
+           (argv(tmp_path / "uninterrupted" / "cache"), tmp_path / "reference"))
     made = DemoSet.load(next(checkpoints.glob("*/demos.npz")))
+    reference = DemoSet.load(next((tmp_path / "uninterrupted" / "cache" / "demos" / TASK).glob("*/demos.npz")))
     committed = DemoSet.load(guard.fixture_path(TASK))
-    assert (made.bad, made.good, made.unseen) == (committed.bad, committed.good, committed.unseen)
-    for a, b in zip(made.trajectories, committed.trajectories, strict=True):
+    assert (made.bad, made.good, made.unseen) == (reference.bad, reference.good, reference.unseen)
+    for a, b in zip(made.trajectories, reference.trajectories, strict=True):
         np.testing.assert_array_equal(a.observations, b.observations)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.rewards, b.rewards)
-    check_no_corrupt_files(tmp_path / "cache")
+    assert (made.bad, made.good, made.unseen) == (committed.bad, committed.good, committed.unseen)
+    assert [(t.checkpoint, len(t)) for t in made.trajectories] == [(t.checkpoint, len(t)) for t in committed.trajectories]
+    check_no_corrupt_files(tmp_path / "killed" / "cache")
 
 
 @pytest.mark.slow
