@@ -251,7 +251,7 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
     """Sabotage: every ranked trajectory gets another one's rank before snippet pairs are labelled.
 
     Wraps the snippet sampler the shared reward learner calls
-    (``genil.methods.sample_snippet_pairs``), so GenIL and T-REX both learn
+    (``genil.methods.sample_snippet_pairs``), so GenIL, T-REX and D-REX all learn
     from labels that carry no (T-REX: inverted) information. Trajectory i gets
     the constant per-step rank of trajectory ``perm[i]``, a derangement.
     """

@@ -1,4 +1,4 @@
-"""CI guard on extrapolation quality: GenIL and T-REX on committed demo fixtures stay above versioned floors.
+"""CI guard on extrapolation quality: every learned-reward method on each committed demo fixture stays above its floors.
 
 The floors live in ``tests/regression_floors.toml`` (how they were chosen is
 written there) and are refreshed only by ``python tests/refresh_floors.py
