@@ -42,7 +42,7 @@ from genil.methods import Learned, LearnedPolicy, LearnedReward, Method, get_met
 from genil.metrics import extrapolation_metrics, normalise_returns
 from genil.probes import probe_results
 from genil.progress import Log, make_log
-from genil.provenance import code_version, hardware, record_run
+from genil.provenance import HARDWARE_COLUMNS, UNRECORDED, code_version, hardware, record_run
 from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, RUN_COLUMNS, RUN_KEY, check_results, table_path, upsert
 from genil.rl import evaluate, train_policy
 from genil.seeding import derive_seed, make_rng
@@ -200,7 +200,8 @@ def extrapolation_stage(run: RunContext, learned: Learned, demo_set: DemoSet, lo
     probe_metrics, probe_points = probe_results(run.task, learned.model.per_step_rewards, demo_set,
                                                 run.spec.seed, true, predicted)
     metrics, points = {**metrics, **probe_metrics}, points + probe_points
-    result = {"metrics": {k: float(v) for k, v in metrics.items()}, "common_length": common, "points": points}
+    result = {"metrics": {k: float(v) for k, v in metrics.items()}, "common_length": common, "points": points,
+              "hardware": hardware(selected_device())}
     write_json(run.directory / "extrapolation.json", result)
     return result
 
@@ -238,6 +239,7 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
             "returns": evaluation.returns.tolist(),
             "lengths": evaluation.lengths.tolist(),
             "seconds": round(time.perf_counter() - started, 2),
+            "hardware": hardware(selected_device()),
         }
         write_json(path, record)
         log(f"{spec.label()}: model {trial}: true return {np.mean(evaluation.returns):.1f} ± {np.std(evaluation.returns):.1f}")
@@ -256,14 +258,22 @@ def demo_returns(demo_set: DemoSet, horizon: int | None) -> tuple[float, float]:
     return float(bad.rewards[:horizon].sum()), float(good.rewards[:horizon].sum())
 
 
-def tidy_rows(spec: RunSpec, key: str, stamp: dict[str, str], demo_set: DemoSet, extrapolation: dict | None,
+def stage_hardware(record: dict) -> dict[str, str]:
+    """The hardware a stage file's numbers were computed on (stage files older than the record: unrecorded)."""
+    return record.get("hardware") or dict.fromkeys(HARDWARE_COLUMNS, UNRECORDED)
+
+
+def tidy_rows(spec: RunSpec, key: str, code: str, demo_set: DemoSet, extrapolation: dict | None,
               policies: list[dict], horizon: int | None) -> pd.DataFrame:
+    """Tidy rows of one run; each stage's rows name the hardware that computed that stage, even when cached."""
     rows = []
     base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
-            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key, **stamp}
+            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key, "code_version": code}
     if extrapolation is not None:
+        made_on = stage_hardware(extrapolation)
         for metric, value in sorted(extrapolation["metrics"].items()):
-            rows.append({**base, "trial": 0, "stage": "extrapolation", "metric": metric, "value": float(value)})
+            rows.append({**base, **made_on, "trial": 0, "stage": "extrapolation", "metric": metric,
+                         "value": float(value)})
     bad, good = demo_returns(demo_set, horizon)
     for record in policies:
         returns = np.asarray(record["returns"])
@@ -274,7 +284,8 @@ def tidy_rows(spec: RunSpec, key: str, stamp: dict[str, str], demo_set: DemoSet,
             "episode_length_mean": float(np.mean(record["lengths"])),
         }
         for metric, value in values.items():
-            rows.append({**base, "trial": record["trial"], "stage": "policy", "metric": metric, "value": float(value)})
+            rows.append({**base, **stage_hardware(record), "trial": record["trial"], "stage": "policy",
+                         "metric": metric, "value": float(value)})
     return pd.DataFrame(rows, columns=list(RUN_COLUMNS))
 
 
@@ -353,11 +364,9 @@ def execute(
     check_storable(run, results_dir)
     directory.mkdir(parents=True, exist_ok=True)
     log = make_log(directory / "log.txt", quiet=quiet)
-    device = selected_device()
-    stamp = {"code_version": code_version(), **hardware(device)}
     imported_demos = None if imported is None else {"name": spec.demos, "sha256": imported.metadata["sha256"]}
     record_run(directory, {"spec": to_dict(spec), "config": config.to_dict(), "key": key, "imported_demos": imported_demos},
-               device, command)
+               selected_device(), command)
     log(f"{spec.label()}: stage {stage}, run directory {directory}")
 
     demo_set = imported if imported is not None else load_or_create_demos(config, cache_dir, log, spec.demonstrator)[0]
@@ -378,7 +387,7 @@ def execute(
     if stage in ("policy", "all"):
         policies = policy_stage(run, learned, log)
 
-    rows = tidy_rows(spec, key, stamp, demo_set, extrapolation, policies, config.policy.max_episode_steps)
+    rows = tidy_rows(spec, key, code_version(), demo_set, extrapolation, policies, config.policy.max_episode_steps)
     points = point_rows(spec, key, extrapolation)
     register_variant(results_dir, spec.variant, config)
     if not rows.empty:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from genil.metrics import BEYOND_DEMO_KEYS
+from genil.provenance import HARDWARE_COLUMNS
 
 BOUNDED_PREFIXES = {("pearson", "spearman", "kendall", "partial_spearman"): (-1.0, 1.0), ("frac_",): (0.0, 1.0),
                     ("n_",): (0.0, math.inf)}
@@ -87,7 +88,16 @@ def _extrapolation_fault(data: Any) -> str | None:
         return f"common_length is {data.get('common_length')!r}, not a positive integer"
     faults = [_metric_fault(name, value) for name, value in data["metrics"].items()]
     faults += [_point_fault(k, point) for k, point in enumerate(data["points"])]
-    return next((f for f in faults if f), None)
+    return next((f for f in faults if f), None) or _hardware_fault(data)
+
+
+def _hardware_fault(data: dict) -> str | None:
+    """A stage's ``hardware`` record, where present: one string per hardware column."""
+    made_on = data.get("hardware")
+    if made_on is None or (isinstance(made_on, dict) and set(made_on) == set(HARDWARE_COLUMNS)
+                           and all(isinstance(v, str) for v in made_on.values())):
+        return None
+    return f"hardware is {made_on!r}, not one string for each of {list(HARDWARE_COLUMNS)}"
 
 
 def _policy_fault(data: Any, trial: int) -> str | None:
@@ -98,7 +108,7 @@ def _policy_fault(data: Any, trial: int) -> str | None:
         return f"returns is {returns!r}, not a non-empty list of finite numbers"
     if not isinstance(lengths, list) or len(lengths) != len(returns) or not all(_integer(n) and n >= 1 for n in lengths):
         return f"lengths is {lengths!r}, not one positive integer per return"
-    return None
+    return _hardware_fault(data)
 
 
 def _checked(path: Path, fault) -> Read:

@@ -97,7 +97,9 @@ def _point(field, value):
     ("extrapolation.json", _metric("kendall", "abc"), "metric kendall is 'abc', not a number"),
     ("extrapolation.json", _point("true_return", "abc"), "point 0's true_return is 'abc'"),
     ("fit.json", lambda data: [], "it must be an object"),
-], ids=["spearman 5.0", "text metric", "text point", "fit.json a list"])
+    ("extrapolation.json", lambda data: {**data, "hardware": "a GPU"},
+     "hardware is 'a GPU', not one string for each of ['cpu_model', 'torch_build', 'device']"),
+], ids=["spearman 5.0", "text metric", "text point", "fit.json a list", "hardware a string"])
 def test_a_corrupt_stage_file_is_recomputed_never_copied_into_the_table(finished, tmp_path, capsys, name, edit, fault):
     space, directory = _copy(finished, tmp_path / "copy")
     _edit_json(directory / name, edit)
@@ -111,6 +113,19 @@ def test_a_corrupt_stage_file_is_recomputed_never_copied_into_the_table(finished
         assert again.keys() == original.keys() and again["n_pairs"] == original["n_pairs"]
     else:
         assert again == original
+
+
+def test_rows_of_a_cached_stage_name_the_hardware_that_computed_it(finished, tmp_path, capsys):
+    space, directory = _copy(finished, tmp_path / "copy")
+    elsewhere = {"cpu_model": "Other CPU", "torch_build": "2.13.0+cu128", "device": "cuda (Other GPU)"}
+    _edit_json(directory / "extrapolation.json", lambda data: {**data, "hardware": elsewhere})
+    assert main(space.argv(*TREX)) == 0, capsys.readouterr().err
+    made_on = space.runs()[list(elsewhere)].drop_duplicates()
+    assert made_on.to_dict("records") == [elsewhere], "a cached stage keeps the hardware it was computed on"
+    _edit_json(directory / "extrapolation.json", lambda data: {k: v for k, v in data.items() if k != "hardware"})
+    assert main(space.argv(*TREX)) == 0, capsys.readouterr().err
+    assert set(space.runs()["cpu_model"]) == {"unrecorded"}, "a stage file older than the record: unrecorded"
+    assert set(finished.runs()["cpu_model"]) not in ({"unrecorded"}, {"Other CPU"})
 
 
 def test_a_corrupt_policy_record_is_evaluated_again(tmp_path, capsys):
