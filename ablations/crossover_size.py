@@ -22,15 +22,15 @@ from typing import TYPE_CHECKING
 
 import pandas as pd
 
-from genil.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
 from genil.cli import guarded
-from genil.errors import DataError
-from genil.reports import load_metric
-from genil.results import describe_available
-from genil.variants import variant_label
+from genil.configuration.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
+from genil.configuration.variants import variant_label
+from genil.infra.errors import DataError
+from genil.infra.results import describe_available
+from genil.views.reports import load_metric
 
 if TYPE_CHECKING:
-    from genil.runner import RunSpec
+    from genil.pipeline.run_spec import RunSpec
 
 DEFAULT_STEPS = (1, 3, 9, 27)
 FIELD = "genetic.crossover_step"
@@ -41,7 +41,9 @@ METRIC = "return_mean"
 def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str) -> list[RunSpec]:
     """GenIL cells of the grid: per step the override ``genetic.crossover_step=K``, which is also its rows' variant
     label (:func:`per_seed` reads K back from it)."""
-    from genil.grid import expand  # here, not at the top: Figure 4 imports this module and must not import torch
+    from genil.pipeline.grid import (
+        expand,  # here, not at the top: Figure 4 imports this module and must not import torch
+    )
 
     cells: list[RunSpec] = []
     for step in steps:
@@ -87,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def run() -> int:
         import torch
 
-        from genil.grid import GridOptions, run_grid
+        from genil.pipeline.grid import GridOptions, run_grid
 
         args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))

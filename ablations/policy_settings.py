@@ -29,7 +29,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from genil.arguments import (
+from genil.cli import guarded
+from genil.configuration.arguments import (
     DEFAULT_RESULTS,
     Parser,
     add_cache_dir,
@@ -40,12 +41,11 @@ from genil.arguments import (
     add_tasks,
     default_cache,
 )
-from genil.cli import guarded
-from genil.grid import GridOptions, expand, run_grid
-from genil.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
-from genil.results import load_runs
-from genil.store import write_text
-from genil.variants import variant_label
+from genil.configuration.variants import variant_label
+from genil.infra.results import load_runs
+from genil.infra.store import write_text
+from genil.pipeline.grid import GridOptions, expand, run_grid
+from genil.views.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
 
 SETTINGS: dict[str, tuple[str, ...]] = {
     "obs-norm": ("policy.normalize_observations=true", "policy.reward_scaling=return_std"),

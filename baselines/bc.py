@@ -6,12 +6,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from genil.cloning import BCConfig, train_bc
-from genil.config import ExperimentConfig
-from genil.data import Demonstrations
-from genil.methods import LearnedPolicy
-from genil.progress import Log
-from genil.tasks import Task
+from genil.configuration.config import ExperimentConfig
+from genil.core.cloning import BCConfig, train_bc
+from genil.core.data import Demonstrations
+from genil.core.tasks import Task
+from genil.infra.progress import Log
+from genil.methods.base import LearnedPolicy
 
 
 class BC:

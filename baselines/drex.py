@@ -18,17 +18,17 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from genil.checks import bounded, check_fields
-from genil.cloning import BCConfig, train_bc
-from genil.config import ExperimentConfig
-from genil.data import Demonstrations
-from genil.errors import require
-from genil.methods import LearnedReward, learn_reward
-from genil.progress import Log
-from genil.ranking import RankedSet
-from genil.rollouts import record_episodes
-from genil.seeding import child_seed
-from genil.tasks import Task
+from genil.configuration.config import ExperimentConfig
+from genil.core.cloning import BCConfig, train_bc
+from genil.core.data import Demonstrations
+from genil.core.ranking import RankedSet
+from genil.core.tasks import Task
+from genil.infra.checks import bounded, check_fields
+from genil.infra.errors import require
+from genil.infra.progress import Log
+from genil.infra.seeding import child_seed
+from genil.methods.base import LearnedReward, learn_reward
+from genil.pipeline.rollouts import record_episodes
 
 
 @dataclass(frozen=True)

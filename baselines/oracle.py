@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from genil.config import ExperimentConfig
-from genil.data import StateOnlyDemos
-from genil.methods import TrueReward
-from genil.progress import Log
-from genil.tasks import Task
+from genil.configuration.config import ExperimentConfig
+from genil.core.data import StateOnlyDemos
+from genil.core.tasks import Task
+from genil.infra.progress import Log
+from genil.methods.base import TrueReward
 
 
 class Oracle:

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from genil.config import ExperimentConfig
-from genil.data import StateOnlyDemos
-from genil.methods import LearnedReward
-from genil.progress import Log
-from genil.reward import RewardModel, make_reward_net
-from genil.seeding import child_seed
-from genil.tasks import Task
+from genil.configuration.config import ExperimentConfig
+from genil.core.data import StateOnlyDemos
+from genil.core.reward import RewardModel, make_reward_net
+from genil.core.tasks import Task
+from genil.infra.progress import Log
+from genil.infra.seeding import child_seed
+from genil.methods.base import LearnedReward
 
 
 class RandomReward:

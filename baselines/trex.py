@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from genil.config import ExperimentConfig
-from genil.data import StateOnlyDemos
-from genil.methods import LearnedReward, learn_reward
-from genil.progress import Log
-from genil.ranking import RankedSet
-from genil.tasks import Task
+from genil.configuration.config import ExperimentConfig
+from genil.core.data import StateOnlyDemos
+from genil.core.ranking import RankedSet
+from genil.core.tasks import Task
+from genil.infra.progress import Log
+from genil.methods.base import LearnedReward, learn_reward
 
 
 class TREX:

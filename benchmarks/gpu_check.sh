@@ -73,9 +73,9 @@ step() {  # step NAME SECONDS COMMAND...: run COMMAND under a time limit, log it
 
 step environment 30 "$PY" - "$DEVICE" <<'EOF' || exit 1
 import sys
-from genil.devices import select_device
-from genil.errors import GenilError
-from genil.provenance import hardware
+from genil.infra.devices import select_device
+from genil.infra.errors import GenilError
+from genil.infra.provenance import hardware
 try:
     device = select_device(sys.argv[1])
 except GenilError as error:  # `cuda` without a GPU: its one error line, and the check stops
@@ -89,7 +89,7 @@ step smoke_grid 270 "$PY" -m genil grid --tasks halfcheetah --seeds 0 --preset s
 step recorded 30 "$PY" - "$RESULTS" "$GENIL_CACHE_DIR" "$DEVICE" <<'EOF'
 import json, sys
 from pathlib import Path
-from genil.results import load_runs
+from genil.infra.results import load_runs
 results, cache, device = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
 configs = sorted((cache / "runs" / "smoke" / "halfcheetah").glob("*/*/config.json"))
 used = {json.loads(p.read_text())["device"]["used"] for p in configs}

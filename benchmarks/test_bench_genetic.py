@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from genil.genetic import GeneticConfig, breed, initial_ranked_set
-from genil.ranking import SnippetConfig, sample_snippet_pairs
+from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
+from genil.core.ranking import SnippetConfig, sample_snippet_pairs
 
 
 def _halfcheetah_demos():

@@ -34,10 +34,10 @@ GROWTH_BYTES = 200 * 2**20  # 10x the pairs may add at most this much
 CHILD = r'''
 import json, resource, sys
 import numpy as np, torch
-from genil.genetic import GeneticConfig, breed, initial_ranked_set
-from genil.ranking import SnippetConfig, sample_snippet_pairs
-from genil.reward import RewardConfig, train_reward
-from genil.tasks import get_task
+from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
+from genil.core.ranking import SnippetConfig, sample_snippet_pairs
+from genil.core.reward import RewardConfig, train_reward
+from genil.core.tasks import get_task
 
 torch.set_num_threads(1)
 n_pairs, demo_steps, steps = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])

@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from genil.arguments import (
+from genil.configuration.arguments import (
     DEFAULT_RESULTS,
     Parser,
     add_cache_dir,
@@ -26,8 +26,8 @@ from genil.arguments import (
     add_tasks,
     default_cache,
 )
-from genil.errors import GenilError
-from genil.registry import method_names
+from genil.configuration.registry import method_names
+from genil.infra.errors import GenilError
 
 __all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"]
 
@@ -54,14 +54,14 @@ def _unit(parser: argparse.ArgumentParser) -> None:
 def cmd_demos(args: argparse.Namespace) -> int:
     import pandas as pd
 
-    from genil import demonstrators
-    from genil.config import resolve_config
-    from genil.demos import check_order, demos_key, summarise
-    from genil.grid import check_unique, make_demo_sets
-    from genil.progress import make_log
-    from genil.provenance import code_version
-    from genil.store import check_writable
-    from genil.tasks import get_task
+    from genil.configuration.config import resolve_config
+    from genil.core.tasks import get_task
+    from genil.infra.progress import make_log
+    from genil.infra.provenance import code_version
+    from genil.infra.store import check_writable
+    from genil.pipeline import demonstrators
+    from genil.pipeline.demos import check_order, demos_key, summarise
+    from genil.pipeline.grid import check_unique, make_demo_sets
 
     if args.task is None:
         raise GenilError("demos needs --task T (or `demos import --task T --from PATH --name NAME`)")
@@ -98,7 +98,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
 
 
 def cmd_demos_import(args: argparse.Namespace) -> int:
-    from genil.imports import import_demos
+    from genil.pipeline.imports import import_demos
 
     demo_set, path = import_demos(args.task, args.source, args.name, args.cache_dir, bad_episode=args.bad_episode,
                                   good_episode=args.good_episode, replace=args.replace)
@@ -112,8 +112,8 @@ def cmd_demos_import(args: argparse.Namespace) -> int:
 
 
 def cmd_demos_export(args: argparse.Namespace) -> int:
-    from genil.config import resolve_config
-    from genil.exports import export_demos
+    from genil.configuration.config import resolve_config
+    from genil.pipeline.exports import export_demos
 
     config = resolve_config(args.preset, args.task, args.overrides)
     manifest = export_demos(config, args.cache_dir, args.demo_seed, args.to)
@@ -124,7 +124,7 @@ def cmd_demos_export(args: argparse.Namespace) -> int:
 
 
 def _grid_options(args: argparse.Namespace):
-    from genil.grid import GridOptions
+    from genil.pipeline.grid import GridOptions
 
     return GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir,
                        torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet)
@@ -139,8 +139,8 @@ def _summarise_results(results) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from genil.grid import expand, run_grid
-    from genil.variants import variant_label
+    from genil.configuration.variants import variant_label
+    from genil.pipeline.grid import expand, run_grid
 
     demo_seeds = None if args.demo_seed is None else [args.demo_seed]
     specs = expand([args.task], [args.method], [args.seed], args.preset, args.overrides,
@@ -150,8 +150,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_grid(args: argparse.Namespace) -> int:
-    from genil.grid import expand, run_grid, run_grid_distributed
-    from genil.variants import variant_label
+    from genil.configuration.variants import variant_label
+    from genil.pipeline.grid import expand, run_grid, run_grid_distributed
 
     specs = expand(args.tasks, args.methods, args.seeds, args.preset, args.overrides,
                    variant_label(args.overrides, args.variant, args.demos), args.demo_seeds, args.demos)
@@ -170,7 +170,7 @@ def _check_bootstrap_seed(seed: int) -> None:
 
 
 def cmd_leaderboard(args: argparse.Namespace) -> int:
-    from genil.leaderboard import write_leaderboard
+    from genil.views.leaderboard import write_leaderboard
 
     _check_bootstrap_seed(args.bootstrap_seed)
     print(write_leaderboard(args.results_dir, args.preset, seed=args.bootstrap_seed, unit=args.unit or "demonstrator"))
@@ -178,11 +178,11 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from genil.reports import write_comparison
+    from genil.views.reports import write_comparison
 
     _check_bootstrap_seed(args.bootstrap_seed)
     if args.plan is not None:
-        from genil.analysis_plan import default_plan_path, load_plan, write_plan_report
+        from genil.views.analysis_plan import default_plan_path, load_plan, write_plan_report
 
         chosen = [f"--{name}" for name in ("a", "b", "metric", "unit") if getattr(args, name) is not None]
         if chosen:
@@ -201,8 +201,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_plan(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from genil.planner import plan_rows, plan_text
-    from genil.reports import comparison_rows, unit_means
+    from genil.views.planner import plan_rows, plan_text
+    from genil.views.reports import comparison_rows, unit_means
 
     if not 0.0 < args.power < 1.0 or not 0.0 < args.alpha < 1.0:
         raise GenilError(f"--power and --alpha must lie in (0, 1), got {args.power} and {args.alpha}")
@@ -221,7 +221,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_db(args: argparse.Namespace) -> int:
-    from genil import db
+    from genil.infra import db
 
     directory = args.dir or default_cache() / "postgres"
     if args.action == "stop":
@@ -238,10 +238,16 @@ def cmd_db(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="python -m genil", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+def _compared(parser: argparse.ArgumentParser, *, required: bool, metric: str | None) -> None:
+    """``--a``, ``--b`` and ``--metric`` (default: normalized_score): the two methods compared and on what.
 
+    Free names (not the registry's): the table says which methods it has, and the error lists them."""
+    parser.add_argument("--a", required=required, default=None)
+    parser.add_argument("--b", required=required, default=None)
+    parser.add_argument("--metric", default=metric, help="the metric compared (default: normalized_score)")
+
+
+def _add_demos(sub) -> None:
     demos = sub.add_parser("demos", help="train the PPO demonstrators, record their demo sets (cached), report them")
     add_tasks(demos, "--task", help="the task (required)")
     demos.add_argument("--demo-seeds", nargs="+", type=int, default=None,
@@ -270,6 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_cache_dir(exports)
     exports.set_defaults(func=cmd_demos_export)
 
+
+def _add_run(sub) -> None:
     run = sub.add_parser("run", help="one (task, method, seed) run")
     add_tasks(run, "--task", required=True)
     add_methods(run, "--method", required=True)
@@ -282,6 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(run)
     run.set_defaults(func=cmd_run)
 
+
+def _add_grid(sub) -> None:
     grid = sub.add_parser("grid", help="every (task, method, seed) combination")
     add_tasks(grid, required=True)
     add_methods(grid, default=method_names(), help="(default: every registered method but the calibration rows)")
@@ -302,17 +312,18 @@ def build_parser() -> argparse.ArgumentParser:
     _common(grid)
     grid.set_defaults(func=cmd_grid)
 
+
+def _add_leaderboard(sub) -> None:
     board = sub.add_parser("leaderboard", help="regenerate results/<preset>/LEADERBOARD.md from that preset's tidy tables")
     board.add_argument("--bootstrap-seed", type=int, default=0)
     _unit(board)
     _view(board)
     board.set_defaults(func=cmd_leaderboard)
 
+
+def _add_compare(sub) -> None:
     compare = sub.add_parser("compare", help="statistical comparison of two methods (exploratory), or --plan")
-    # Free names (not the registry's): the table says which methods it has, and the error lists them.
-    compare.add_argument("--a", default=None)
-    compare.add_argument("--b", default=None)
-    compare.add_argument("--metric", default=None, help="the metric compared (default: normalized_score)")
+    _compared(compare, required=False, metric=None)
     compare.add_argument("--bootstrap-seed", type=int, default=0, help="seeds the bootstraps of --unit run")
     compare.add_argument("--plan", nargs="?", const="", default=None, type=lambda text: Path(text) if text else "",
                          metavar="PATH", help="run the pre-specified analysis in PATH (default: "
@@ -321,10 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     _view(compare)
     compare.set_defaults(func=cmd_compare)
 
+
+def _add_plan(sub) -> None:
     plan = sub.add_parser("plan", help="demonstrators a paired comparison needs, from the existing rows as a pilot")
-    plan.add_argument("--a", required=True)
-    plan.add_argument("--b", required=True)
-    plan.add_argument("--metric", default="normalized_score")
+    _compared(plan, required=True, metric="normalized_score")
     plan.add_argument("--power", type=float, default=0.8, help="power asked for (default: 0.8)")
     plan.add_argument("--alpha", type=float, default=0.05, help="family-wise level before Holm (default: 0.05)")
     plan.add_argument("--seeds-per-demonstrator", type=int, default=None,
@@ -332,12 +343,26 @@ def build_parser() -> argparse.ArgumentParser:
     _view(plan)
     plan.set_defaults(func=cmd_plan)
 
+
+def _add_db(sub) -> None:
     database = sub.add_parser("db", help="a local PostgreSQL server (pgserver) to try many workers on one machine")
     database.add_argument("action", choices=("start", "stop"))
     database.add_argument("--dir", type=Path, default=None,
                           help="data directory (default: $GENIL_CACHE_DIR/postgres or ~/.cache/genil-bench/postgres)")
     database.add_argument("--database", default=None, help="create this database if missing and print its URL")
     database.set_defaults(func=cmd_db)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="python -m genil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_demos(sub)
+    _add_run(sub)
+    _add_grid(sub)
+    _add_leaderboard(sub)
+    _add_compare(sub)
+    _add_plan(sub)
+    _add_db(sub)
     return parser
 
 
@@ -359,7 +384,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, "cache_dir", "unset") is None:
             args.cache_dir = default_cache()
         if hasattr(args, "device"):
-            from genil.devices import select_device
+            from genil.infra.devices import select_device
 
             select_device(args.device)  # before any work: `cuda` without a GPU is one error line
         if hasattr(args, "torch_threads"):

@@ -1,4 +1,4 @@
-"""Table 1 and Figures 3-4 of the GenIL paper, regenerated from the tidy results tables.
+"""Table 1 and Figures 3, 4 and 5 of the GenIL paper, regenerated from the tidy results tables.
 
 ``python -m paper_figures table1|figure3|figure4|all --preset P`` writes into
 ``paper_figures/<preset>/``; every file names its preset. The paper's own

@@ -7,9 +7,9 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from genil.arguments import Parser, add_preset, add_results_dir
 from genil.cli import guarded
-from genil.errors import DataError
+from genil.configuration.arguments import Parser, add_preset, add_results_dir
+from genil.infra.errors import DataError
 from paper_figures import demonstrators, figure3, figure4, figure5, table1
 
 OUTPUTS = ("table1", "figure3", "figure4", "figure5", "demonstrators", "all")

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
-from genil import demonstrators
-from genil.errors import DataError
-from genil.reports import order_tasks
+from genil.infra.errors import DataError
+from genil.pipeline import demonstrators
+from genil.views.reports import order_tasks
 from paper_figures import style
 
 

@@ -3,13 +3,13 @@
 One figure per task, one panel per reward method (BC learns no reward and
 has no panel). Points are the demos and the unseen checkpoint rollouts of
 every seed (each seed scaled on its own demos ∪ unseen, see
-:func:`genil.metrics.normalise_returns`); the shaded band is the demo range
+:func:`genil.core.metrics.normalise_returns`); the shaded band is the demo range
 (true returns between the bad and the good demo; one band per distinct
 demo pair); the legend gives the mean over seeds of the unseen-trajectory
 Spearman, Kendall and length-controlled partial Spearman correlations, and
-the beyond-demo metrics (:func:`genil.metrics.beyond_demo_metrics`): how
+the beyond-demo metrics (:func:`genil.core.metrics.beyond_demo_metrics`): how
 the trajectories above the good demo and below the bad demo are ranked.
-The dashed line is y = x. Reward probes (:mod:`genil.probes`, where the
+The dashed line is y = x. Reward probes (:mod:`genil.pipeline.probes`, where the
 points table has them) are drawn as black markers on the same scale, which
 they may leave: a probe above the good demo's height is a rollout the learned
 reward prefers to the good demo.
@@ -27,8 +27,8 @@ from matplotlib.axes import Axes
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from genil.reports import CORRELATIONS, fmt, mean_extrapolation, order_methods, order_tasks, select
-from genil.results import load_points, load_runs
+from genil.infra.results import load_points, load_runs
+from genil.views.reports import CORRELATIONS, fmt, mean_extrapolation, order_methods, order_tasks, select
 from paper_figures import style
 
 LEGEND_NAMES = {"spearman": "Spearman", "kendall": "Kendall", "partial_spearman_length": "partial (length)"}

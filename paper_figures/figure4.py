@@ -20,7 +20,7 @@ import seaborn as sns
 from matplotlib.ticker import FixedLocator, NullLocator
 
 from ablations.crossover_size import METHOD, per_seed
-from genil.reports import order_tasks
+from genil.views.reports import order_tasks
 from paper_figures import style
 
 

@@ -14,7 +14,7 @@ averaged over its PPO models and over the episodes that ended in each PPO
 update (an update where none ended keeps the run's last value), then the runs
 of each demonstrator are averaged; lines are the mean over demonstrators with
 a 95% Student-t interval over them (the demonstrator is the independent unit;
-:func:`genil.nested.t_interval`). The right panel's
+:func:`genil.estimators.nested.t_interval`). The right panel's
 axis is linear on [-1, 1] and logarithmic beyond, so an untrained reward's
 far-off values do not flatten the others. Reward hacking shows as learned
 return up while true return goes down.
@@ -30,11 +30,11 @@ import pandas as pd
 import seaborn as sns
 from matplotlib.ticker import FuncFormatter
 
-from genil.curves import CURVE_COLUMNS, CURVES_FILE, IDENTITY
-from genil.errors import DataError
-from genil.nested import t_interval
-from genil.reports import order_methods, order_tasks, select, unit_columns
-from genil.results import POINT_COLUMNS, POINTS_FILE, read_table, table_path
+from genil.estimators.nested import t_interval
+from genil.infra.errors import DataError
+from genil.infra.results import POINT_COLUMNS, POINTS_FILE, read_table, table_path
+from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE, IDENTITY
+from genil.views.reports import order_methods, order_tasks, select, unit_columns
 from paper_figures import style
 
 

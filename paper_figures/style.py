@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
 import seaborn as sns  # noqa: E402
 
-from genil.store import atomic_write  # noqa: E402
+from genil.infra.store import atomic_write  # noqa: E402
 
 METHOD_LABELS = {"genil": "GenIL", "trex": "T-REX", "drex": "D-REX", "bc": "BC", "oracle": "Oracle", "random_reward": "Random reward"}
 TASK_LABELS = {
@@ -31,7 +31,7 @@ PROBE_STYLES = {
     "probe_alternating": dict(color="0.15", marker="1", label="probe: max-magnitude alternating"),
     "probe_noop": dict(color="0.15", marker="x", label="probe: no-op"),
 }
-"""Figure 3: reward probes (genil.probes), by points-table role; unfilled black markers."""
+"""Figure 3: reward probes (genil.pipeline.probes), by points-table role; unfilled black markers."""
 RETURN_COLOR = PALETTE[0]
 """Figure 4: mean return and its band (blue, as in the paper)."""
 SPREAD_COLOR = PALETTE[3]

@@ -24,9 +24,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.paired import demonstrator_means, nesting
-from genil.registry import CALIBRATION
-from genil.reports import (
+from genil.configuration.registry import CALIBRATION
+from genil.core.tasks import get_task
+from genil.estimators.paired import demonstrator_means, nesting
+from genil.infra.results import load_runs, table_path
+from genil.infra.store import write_text
+from genil.views.reports import (
     MISSING,
     SCORE,
     calibrated_scores,
@@ -38,9 +41,6 @@ from genil.reports import (
     unit_columns,
     unit_means,
 )
-from genil.results import load_runs, table_path
-from genil.store import write_text
-from genil.tasks import get_task
 from paper_figures import literature
 from paper_figures.style import method_label, task_label
 

@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 import torch
 
-from genil.config import preset
-from genil.demos import load_or_create_demos
-from genil.progress import make_log
+from genil.configuration.config import preset
+from genil.infra.progress import make_log
+from genil.pipeline.demos import load_or_create_demos
 
 torch.set_num_threads(1)
 # The suite checks the CPU path, determinism bit for bit included, on a GPU machine too (benchmarks/gpu_check.sh
@@ -44,12 +44,12 @@ class Postgres:
 
     def database(self, name: str) -> str:
         """The URL of a new database ``name`` on this server."""
-        from genil import db
+        from genil.infra import db
 
         return db.create_database(db.url(self.server), name)
 
     def stop(self) -> None:
-        from genil import db
+        from genil.infra import db
 
         assert db.stop(self.directory)
 
@@ -67,7 +67,7 @@ def postgres():
     """
     from postgres_server import start_watched
 
-    from genil.errors import GenilError
+    from genil.infra.errors import GenilError
 
     # Not under pytest's temporary tree: that is kept private (0700) to the user, and when run as root
     # the server runs as user pgserver, which must reach its data directory.
@@ -148,7 +148,7 @@ def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos, halfcheetah_de
     ~30 s beyond the demo fixture (step 9 is the preset's own value, so those cells are cached).
     """
     from ablations import crossover_size
-    from genil.grid import GridOptions, expand, run_grid
+    from genil.pipeline.grid import GridOptions, expand, run_grid
     from paper_figures.__main__ import main as figures_main
 
     results = tmp_path_factory.mktemp("smoke_results")
@@ -170,7 +170,7 @@ SYNTHETIC_MEANS = {"genil": 1.0, "trex": 0.5, "drex": 0.2, "bc": 0.0}
 def synthetic_results(tmp_path_factory) -> Path:
     """Tidy tables with the real schema, preset ``small``: 2 tasks × 4 methods × 6 seeds (3 demonstrators) ×
     2 models (BC: 1)."""
-    from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+    from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
 
     rng = np.random.default_rng(0)
     rows = []

@@ -36,7 +36,7 @@ def start_watched(directory: Path):
 
     Stop the watchdog (``terminate()``) after the server's own cleanup when the test run ends normally.
     """
-    from genil import db
+    from genil.infra import db
 
     server = db.start(directory, cleanup_mode="delete")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
@@ -47,7 +47,7 @@ def start_watched(directory: Path):
 
 def watch(pid: int, directory: Path) -> None:
     """Wait for process ``pid`` to end, then stop the server of ``directory`` and delete its parent folder."""
-    from genil import db
+    from genil.infra import db
 
     started = _start_time(pid)
     while started is not None and _start_time(pid) == started:  # the same process (a reused pid is another one)

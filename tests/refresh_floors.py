@@ -12,7 +12,7 @@ Never run by the test suite. Usage, from the repository root::
 
 For every guarded (task, method) (each committed fixture x each learned-reward
 method; ``--tasks`` / ``--methods`` narrow a dry run) each seed 0..N-1 is a
-fresh run on the committed fixture through :func:`genil.runner.execute`; the
+fresh run on the committed fixture through :func:`genil.pipeline.runner.execute`; the
 floor of each metric is ``min(mean - max(k * sd, min_margin), lowest value)``
 over the seeds (sample sd, ddof=1; k = ``--sd-multiplier``, default 3; ``--min-margin``,
 default 0.05), rounded down to 3 decimals. Each sabotage of
@@ -41,11 +41,11 @@ sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve
 
 import regression_guard as guard  # noqa: E402
 
-from genil.config import preset  # noqa: E402
-from genil.demos import DEMOS_CODE_VERSION, demos_key  # noqa: E402
-from genil.provenance import code_version  # noqa: E402
-from genil.store import atomic_write, file_sha256, write_json  # noqa: E402
-from genil.tasks import get_task  # noqa: E402
+from genil.configuration.config import preset  # noqa: E402
+from genil.core.tasks import get_task  # noqa: E402
+from genil.infra.provenance import code_version  # noqa: E402
+from genil.infra.store import atomic_write, file_sha256, write_json  # noqa: E402
+from genil.pipeline.demos import DEMOS_CODE_VERSION, demos_key  # noqa: E402
 
 #: Smallest allowed gap between a floor and the measured mean (some sd are ~0, e.g. T-REX's 100% pair accuracy).
 DEFAULT_MIN_MARGIN = 0.05
@@ -96,12 +96,12 @@ HEADER = """\
 # Written by tests/refresh_floors.py, with the table tests/regression_floors.md (a view of this file).
 #
 # What is guarded: every task with a committed fixture (tests/data/manifest.json) x every method with a
-# learned reward (genil.registry: a `reward` section, calibration rows excluded); per task the metrics
+# learned reward (genil.configuration.registry: a `reward` section, calibration rows excluded); per task the metrics
 # regression_guard.GUARDED_METRICS: held-out (unseen-trajectory) Spearman and Kendall correlation of
 # learned vs true return (on Hopper also partial_spearman_length, since there survival length alone
 # predicts return), and heldout_pair_accuracy, the reward learner's accuracy on its own held-out snippet
 # pairs (fit.json), scored against the true labels. Each is measured by a fresh run of the production path
-# (genil.runner.execute, --preset smoke, stage extrapolation) on the committed demo fixture
+# (genil.pipeline.runner.execute, --preset smoke, stage extrapolation) on the committed demo fixture
 # tests/data/<task>_smoke_demos.npz. CI runs seed `guard_seed`.
 #
 # How each floor was set: the metric was measured at every seed in measured_seeds (a seed changes the GA,
@@ -225,7 +225,7 @@ def packages() -> str:
 
 
 def manifest_entry(task: str, path: Path, command: str, generated_by: str) -> dict:
-    from genil.data import DemoSet
+    from genil.core.data import DemoSet
 
     demo_set = DemoSet.load(path)
     config = preset(guard.PRESET, task)

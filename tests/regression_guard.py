@@ -9,7 +9,7 @@ command that re-measures the floors). Not collected by pytest itself.
   records the command, seeds, code version, demo cache key, size and sha256.
 * :func:`seeded_cache` verifies a fixture's checksum and puts it where the
   demo cache expects it, so a run goes through the production path
-  (:func:`genil.runner.execute`: cache lookup, method ``fit``, extrapolation
+  (:func:`genil.pipeline.runner.execute`: cache lookup, method ``fit``, extrapolation
   stage, tidy rows) without training a demonstrator.
 * :func:`check_floors` is the guard's comparison; the real test and the
   sabotage tests both call it, so the sabotage tests prove that it can fail.
@@ -30,11 +30,12 @@ from unittest import mock
 
 import numpy as np
 
-from genil.config import preset
-from genil.demos import demos_dir, demos_key
-from genil.runner import RunSpec, execute
-from genil.store import file_sha256
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.tasks import get_task
+from genil.infra.store import file_sha256
+from genil.pipeline.demos import demos_dir, demos_key
+from genil.pipeline.run_spec import RunSpec
+from genil.pipeline.runner import execute
 
 TESTS_DIR = Path(__file__).resolve().parent
 DATA_DIR = TESTS_DIR / "data"
@@ -156,7 +157,7 @@ GUARDED_METRICS = {
 
 def learned_reward_methods() -> list[str]:
     """The registry's ranked methods that learn a reward (a ``reward`` config section): the guarded methods."""
-    from genil.registry import method_class, method_names
+    from genil.configuration.registry import method_class, method_names
 
     return [name for name in method_names() if "reward" in method_class(name).sections]
 
@@ -251,14 +252,14 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
     """Sabotage: every ranked trajectory gets another one's rank before snippet pairs are labelled.
 
     Wraps the snippet sampler the shared reward learner calls
-    (``genil.methods.sample_snippet_pairs``), so GenIL, T-REX and D-REX all learn
+    (``genil.methods.base.sample_snippet_pairs``), so GenIL, T-REX and D-REX all learn
     from labels that carry no (T-REX: inverted) information. Trajectory i gets
     the constant per-step rank of trajectory ``perm[i]``, a derangement.
     """
-    import genil.methods
-    from genil.ranking import RankedSet, RankedTrajectory
+    import genil.methods.base
+    from genil.core.ranking import RankedSet, RankedTrajectory
 
-    original = genil.methods.sample_snippet_pairs
+    original = genil.methods.base.sample_snippet_pairs
 
     def sample(ranked, config, rng):
         perm = _derangement(len(ranked.trajectories), np.random.default_rng(seed))
@@ -271,7 +272,7 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
         )
         return original(shuffled, config, rng)
 
-    with mock.patch.object(genil.methods, "sample_snippet_pairs", sample):
+    with mock.patch.object(genil.methods.base, "sample_snippet_pairs", sample):
         yield
 
 
@@ -297,11 +298,11 @@ def zero_learning_rate() -> Iterator[None]:
 def flipped_labels() -> Iterator[None]:
     """Sabotage: the training loss reads every pair's label inverted (the better snippet taken as the worse).
 
-    Patches the T-REX loss the reward trainer calls (``genil.reward.engine.trex_loss``)
+    Patches the T-REX loss the reward trainer calls (``genil.core.reward.engine.trex_loss``)
     to score ``1 - labels``: the learner fits the reverse order, while the held-out
     pair accuracy is still scored against the true labels. A sign slip in the loss.
     """
-    import genil.reward.engine as engine
+    import genil.core.reward.engine as engine
 
     original = engine.trex_loss
 

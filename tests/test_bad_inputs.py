@@ -26,17 +26,17 @@ from test_reliability import TASK, workspace
 
 from ablations import sweep
 from genil.cli import main
-from genil.config import preset, with_overrides
-from genil.data import DemoSet, StateOnlyDemos, Trajectory
-from genil.errors import GenilError
-from genil.imports import import_demos, imported_dir
-from genil.methods import GenIL
-from genil.progress import make_log
-from genil.results import RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
-from genil.runner import check_horizon
-from genil.store import file_sha256
-from genil.tasks import get_task
-from genil.variants import register_variant
+from genil.configuration.config import preset, with_overrides
+from genil.configuration.variants import register_variant
+from genil.core.data import DemoSet, StateOnlyDemos, Trajectory
+from genil.core.tasks import get_task
+from genil.infra.errors import GenilError
+from genil.infra.progress import make_log
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
+from genil.infra.store import file_sha256
+from genil.methods.genil import GenIL
+from genil.pipeline.imports import import_demos, imported_dir
+from genil.pipeline.runner import check_horizon
 from paper_figures.__main__ import main as figures_main
 
 

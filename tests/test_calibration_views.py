@@ -6,9 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil.leaderboard import write_leaderboard
-from genil.reports import calibrated_scores
-from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.views.leaderboard import write_leaderboard
+from genil.views.reports import calibrated_scores
 from paper_figures.__main__ import main as figures_main
 
 RETURNS = {"oracle": [1000.0, 1000.0, 1000.0], "random_reward": [0.0, 0.0, 0.0],

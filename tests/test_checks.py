@@ -8,8 +8,8 @@ from typing import Literal
 import numpy as np
 import pytest
 
-from genil.checks import bounded, check_fields
-from genil.errors import ConfigError
+from genil.infra.checks import bounded, check_fields
+from genil.infra.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -56,8 +56,8 @@ def test_module_entry_point_reports_errors_without_traceback(tmp_path):
 
 
 def test_argument_names_match_the_registries():
-    from genil.arguments import STAGES, TASK_NAMES
-    from genil.runner import STAGES as RUN_STAGES
-    from genil.tasks import TASKS
+    from genil.configuration.arguments import STAGES, TASK_NAMES
+    from genil.core.tasks import TASKS
+    from genil.pipeline.runner import STAGES as RUN_STAGES
 
     assert TASK_NAMES == tuple(TASKS) and STAGES is RUN_STAGES

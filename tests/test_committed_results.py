@@ -13,9 +13,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from genil.analysis_plan import load_plan
 from genil.cli import main as genil_main
-from genil.demonstrators import room_ratio
+from genil.pipeline.demonstrators import room_ratio
+from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -2,10 +2,10 @@ import dataclasses
 
 import pytest
 
-from genil.config import ExperimentConfig, preset, with_overrides
-from genil.errors import ConfigError, GenilError
-from genil.registry import PRESETS
-from genil.tasks import TASKS
+from genil.configuration.config import ExperimentConfig, preset, with_overrides
+from genil.configuration.registry import PRESETS
+from genil.core.tasks import TASKS
+from genil.infra.errors import ConfigError, GenilError
 
 
 @pytest.mark.parametrize("name", PRESETS)

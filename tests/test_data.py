@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from genil.data import DemoSet, Trajectory
-from genil.errors import DataError
+from genil.core.data import DemoSet, Trajectory
+from genil.infra.errors import DataError
 
 
 def trajectory(length=20, obs_shape=(17,), checkpoint=0, rng=None, dtype=np.float32):

@@ -6,17 +6,24 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil import demonstrators
 from genil.cli import main
-from genil.config import preset, with_overrides
-from genil.data import DemoSet, Trajectory
-from genil.demos import check_order, checkpoint_path, demos_dir, load_or_create_demos, normalizer_path, room_above_good
-from genil.errors import ConfigError, DataError, GenilError
-from genil.grid import expand
-from genil.leaderboard import write_leaderboard
-from genil.reports import unit_means, write_comparison
-from genil.results import RUN_COLUMNS, read_table
-from genil.tasks import get_task
+from genil.configuration.config import preset, with_overrides
+from genil.core.data import DemoSet, Trajectory
+from genil.core.tasks import get_task
+from genil.infra.errors import ConfigError, DataError, GenilError
+from genil.infra.results import RUN_COLUMNS, read_table
+from genil.pipeline import demonstrators
+from genil.pipeline.demos import (
+    check_order,
+    checkpoint_path,
+    demos_dir,
+    load_or_create_demos,
+    normalizer_path,
+    room_above_good,
+)
+from genil.pipeline.grid import expand
+from genil.views.leaderboard import write_leaderboard
+from genil.views.reports import unit_means, write_comparison
 
 TINY = ("demos.updates=8", "demos.checkpoint_every=2", "demos.bad_checkpoint=2", "demos.good_checkpoint=4",
         "demos.unseen_checkpoints=0,6,8", "demos.max_episode_steps=40", "demos.ppo.n_steps=64", "demos.normalize=true")

@@ -1,10 +1,10 @@
 import numpy as np
 
-from genil.config import preset
-from genil.data import DemoSet
-from genil.demos import demos_dir, load_or_create_demos
-from genil.provenance import hardware
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.data import DemoSet
+from genil.core.tasks import get_task
+from genil.infra.provenance import hardware
+from genil.pipeline.demos import demos_dir, load_or_create_demos
 
 
 def test_smoke_halfcheetah_demos_have_a_real_spread_of_quality(halfcheetah_demos):

@@ -10,17 +10,18 @@ import pandas as pd
 import pytest
 import torch
 
-from genil import devices
 from genil.cli import main
-from genil.config import preset
-from genil.devices import DEVICE_VARIABLE, resolve_device, select_device, selected_device
-from genil.imports import imported_dir
-from genil.leaderboard import write_leaderboard
-from genil.provenance import HARDWARE_COLUMNS, UNRECORDED, cpu_model, hardware, mixed_hardware, torch_build
-from genil.reports import write_comparison
-from genil.results import RUN_COLUMNS, RUN_KEY, load_runs, read_table, table_path, upsert
-from genil.runner import RunSpec, execute, resolve_run
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.tasks import get_task
+from genil.infra import devices
+from genil.infra.devices import DEVICE_VARIABLE, resolve_device, select_device, selected_device
+from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED, cpu_model, hardware, mixed_hardware, torch_build
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_runs, read_table, table_path, upsert
+from genil.pipeline.imports import imported_dir
+from genil.pipeline.run_spec import RunSpec, resolve_run
+from genil.pipeline.runner import execute
+from genil.views.leaderboard import write_leaderboard
+from genil.views.reports import write_comparison
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURE = ROOT / "tests" / "data" / "halfcheetah_smoke_demos.npz"
@@ -144,8 +145,9 @@ def test_compare_and_the_leaderboard_warn_when_a_cell_mixes_hardware(tmp_path):
 def test_ppo_and_bc_are_built_on_the_selected_device(monkeypatch, no_gpu):
     import numpy as np
 
-    from genil import cloning, rollouts
-    from genil.data import Trajectory
+    from genil.core import cloning
+    from genil.core.data import Trajectory
+    from genil.pipeline import rollouts
 
     asked = []
 

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from genil.cli import main
-from genil.config import preset
-from genil.data import DemoSet
-from genil.demos import demos_dir
-from genil.imports import load_imported_demos
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.data import DemoSet
+from genil.core.tasks import get_task
+from genil.pipeline.demos import demos_dir
+from genil.pipeline.imports import load_imported_demos
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
 

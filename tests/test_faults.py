@@ -45,10 +45,11 @@ from test_sweep import _fake_context, _fake_score
 
 from ablations import sweep
 from genil.cli import main
-from genil.data import DemoSet
-from genil.progress import make_log
-from genil.results import read_table, table_path
-from genil.runner import RunSpec, execute, resolve_run
+from genil.core.data import DemoSet
+from genil.infra.progress import make_log
+from genil.infra.results import read_table, table_path
+from genil.pipeline.run_spec import RunSpec, resolve_run
+from genil.pipeline.runner import execute
 
 ROOT = Path(__file__).resolve().parent.parent
 TREX = ["run", "--task", TASK, "--method", "trex", "--seed", "0", "--preset", "smoke"]

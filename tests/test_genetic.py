@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from genil.errors import ConfigError
-from genil.genetic import (
+from genil.core.genetic import (
     GeneticConfig,
     GeneticSelectionError,
     Offspring,
@@ -14,7 +13,8 @@ from genil.genetic import (
     initial_ranked_set,
     make_offspring,
 )
-from genil.ranking import RankedSet
+from genil.core.ranking import RankedSet
+from genil.infra.errors import ConfigError
 
 
 def _demos(length: int = 1000, obs_shape: tuple[int, ...] = (17,), dtype=np.float32, n_ranks: int = 6) -> RankedSet:

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from genil.cli import main
-from genil.data import DemoSet
-from genil.demos import summarise
-from genil.errors import DataError
-from genil.imports import imported_dir, load_imported_demos
-from genil.results import load_points
-from genil.runner import RunSpec, resolve_run
-from genil.store import file_sha256
+from genil.core.data import DemoSet
+from genil.infra.errors import DataError
+from genil.infra.results import load_points
+from genil.infra.store import file_sha256
+from genil.pipeline.demos import summarise
+from genil.pipeline.imports import imported_dir, load_imported_demos
+from genil.pipeline.run_spec import RunSpec, resolve_run
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
 MINARI_ID = "genil-test/halfcheetah-random-v0"

@@ -1,4 +1,5 @@
-"""The package layout a reader relies on: which package may import which, and modules small enough to read."""
+"""The package layout a reader relies on: which package and which genil layer may import which, and modules and
+functions small enough to read."""
 
 from __future__ import annotations
 
@@ -10,10 +11,21 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("genil", "baselines", "ablations", "paper_figures")
 MAX_LINES = 400
+MAX_FUNCTION_LINES = 70
 FORBIDDEN = {  # package -> the packages its modules must not import (they build on it, not it on them)
     "genil": {"baselines", "ablations", "paper_figures"},
     "baselines": {"ablations", "paper_figures"},
     "ablations": {"paper_figures"},
+}
+LAYERS = {  # genil subpackage -> the genil subpackages it may import besides itself (the command line, genil/cli.py,
+    # sits on top and may import any of them)
+    "infra": set(),
+    "estimators": {"infra"},
+    "core": {"infra", "estimators"},
+    "configuration": {"infra", "estimators", "core"},
+    "methods": {"infra", "estimators", "core", "configuration"},
+    "pipeline": {"infra", "estimators", "core", "configuration", "methods"},
+    "views": {"infra", "estimators", "core", "configuration"},
 }
 
 
@@ -21,15 +33,26 @@ def _modules(package: str) -> list[Path]:
     return sorted((ROOT / package).rglob("*.py"))
 
 
-def _imported_packages(path: Path) -> set[str]:
-    """Top-level names of the packages ``path`` imports statically (the method registry's by-name loading aside)."""
+def _imported_modules(path: Path) -> set[str]:
+    """Dotted names of the modules ``path`` imports statically, at any depth (the registry's by-name loading aside)."""
     names = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            names |= {alias.name.split(".")[0] for alias in node.names}
+            names |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names.add(node.module.split(".")[0])
+            names |= {node.module} | ({f"{node.module}.{alias.name}" for alias in node.names}
+                                      if node.module == "genil" else set())
     return names
+
+
+def _imported_packages(path: Path) -> set[str]:
+    """Top-level names of the packages ``path`` imports."""
+    return {name.split(".")[0] for name in _imported_modules(path)}
+
+
+def _imported_layers(path: Path) -> set[str]:
+    """The genil subpackages ``path`` imports (``genil.core.data`` -> ``core``)."""
+    return {name.split(".")[1] for name in _imported_modules(path) if name.startswith("genil.")}
 
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
@@ -39,13 +62,50 @@ def test_packages_import_only_downwards(package):
     assert not {path: names for path, names in wrong.items() if names}
 
 
+def test_genil_is_its_layers_and_the_command_line():
+    top = {path.name for path in (ROOT / "genil").iterdir() if path.suffix == ".py"}
+    folders = {path.name for path in (ROOT / "genil").iterdir() if path.is_dir() and path.name != "__pycache__"}
+    assert top == {"__init__.py", "__main__.py", "cli.py"}
+    assert folders == set(LAYERS)
+
+
+@pytest.mark.parametrize("layer", sorted(LAYERS))
+def test_layers_import_only_the_layers_below(layer):
+    wrong = {str(path.relative_to(ROOT)): sorted(_imported_layers(path) - LAYERS[layer] - {layer})
+             for path in _modules(f"genil/{layer}")}
+    assert not {path: names for path, names in wrong.items() if names}
+
+
 def test_no_module_is_over_400_lines():
     long = {str(path.relative_to(ROOT)): n for package in PACKAGES for path in _modules(package)
             if (n := len(path.read_text().splitlines())) > MAX_LINES}
     assert not long, f"split these modules (one job each): {long}"
 
 
+def _long_functions(path: Path) -> dict[str, int]:
+    """Function name -> its length in lines (decorators to last line), for each function of ``path`` over the limit."""
+    return {node.name: length
+            for node in ast.walk(ast.parse(path.read_text(), str(path)))
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef)
+            and (length := node.end_lineno - min([node.lineno, *(d.lineno for d in node.decorator_list)]) + 1)
+            > MAX_FUNCTION_LINES}
+
+
+def test_no_function_is_over_70_lines():
+    long = {f"{path.relative_to(ROOT)}:{name}": n for package in PACKAGES for path in _modules(package)
+            for name, n in _long_functions(path).items()}
+    assert not long, f"split these functions: {long}"
+
+
 def test_the_layout_check_sees_imports(tmp_path):
     module = tmp_path / "m.py"
-    module.write_text("import os.path\nfrom baselines.trex import TREX\nfrom . import sibling\n")
-    assert _imported_packages(module) == {"os", "baselines"}
+    module.write_text("import os.path\nfrom baselines.trex import TREX\nfrom . import sibling\n"
+                      "def f():\n    from genil.core.data import DemoSet\n    from genil import views\n")
+    assert _imported_packages(module) == {"os", "baselines", "genil"}
+    assert _imported_layers(module) == {"core", "views"}
+
+
+def test_the_length_check_sees_long_functions(tmp_path):
+    module = tmp_path / "m.py"
+    module.write_text("def short():\n    pass\n\n\ndef long():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
+    assert _long_functions(module) == {"long": MAX_FUNCTION_LINES + 1}

@@ -14,18 +14,18 @@ import textwrap
 import pandas as pd
 import pytest
 
-from genil import registry
 from genil.cli import build_parser
 from genil.cli import main as genil_main
-from genil.config import preset
+from genil.configuration import registry
+from genil.configuration.config import preset
 
 TOY_MODULE = '''
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from genil.errors import require
-from genil.methods import learn_reward
-from genil.ranking import RankedSet
+from genil.infra.errors import require
+from genil.methods.base import learn_reward
+from genil.core.ranking import RankedSet
 
 
 @dataclass(frozen=True)

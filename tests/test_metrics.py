@@ -1,4 +1,4 @@
-"""Tests for genil.metrics: correlations, the paper's ratio, the length confound."""
+"""Tests for genil.core.metrics: correlations, the paper's ratio, the length confound."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from genil.errors import DataError
-from genil.metrics import (
+from genil.core.metrics import (
     BEYOND_DEMO_KEYS,
     beyond_demo_metrics,
     extrapolation_metrics,
@@ -16,6 +15,7 @@ from genil.metrics import (
     normalise_returns,
     partial_spearman,
 )
+from genil.infra.errors import DataError
 
 KEYS = {
     "pearson",

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from genil.nested import paired_t, t_interval
-from genil.planner import paired_power
+from genil.estimators.nested import paired_t, t_interval
+from genil.views.planner import paired_power
 
 ICC = 0.6
 

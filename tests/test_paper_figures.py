@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil.reports import mean_extrapolation
-from genil.results import RUN_COLUMNS, RUN_KEY, load_points, load_runs, table_path, upsert
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_points, load_runs, table_path, upsert
+from genil.views.reports import mean_extrapolation
 from paper_figures import figure3, figure4, literature
 from paper_figures.__main__ import main
 
@@ -176,7 +176,7 @@ def test_views_do_not_import_torch() -> None:
     import sys
 
     modules = ["paper_figures.__main__", "paper_figures.table1", "paper_figures.figure3", "paper_figures.figure4",
-               "paper_figures.figure5", "paper_figures.demonstrators", "genil.reports", "genil.leaderboard"]
+               "paper_figures.figure5", "paper_figures.demonstrators", "genil.views.reports", "genil.views.leaderboard"]
     code = (f"import sys; import {', '.join(modules)}; from genil.cli import build_parser; build_parser(); "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
@@ -205,8 +205,8 @@ def _synthetic_curves(results_dir: Path) -> None:
     """Curves of two methods × two seeds × two models over updates 0-2, and their demos' learned returns (0 and 10)."""
     import pandas as pd
 
-    from genil.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE
-    from genil.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, table_path, upsert
+    from genil.infra.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, table_path, upsert
+    from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE
 
     curves, points = [], []
     for method, slope in (("genil", 100.0), ("trex", -50.0)):

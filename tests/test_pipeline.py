@@ -8,20 +8,21 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from genil.config import preset
-from genil.curves import CURVE_COLUMNS, CURVES_FILE
-from genil.data import Demonstrations, StateOnlyDemos
-from genil.demos import demos_dir, load_or_create_demos
-from genil.errors import GenilError
-from genil.grid import GridOptions, expand, run_grid
-from genil.methods import CALIBRATION, REGISTRY, get_method
-from genil.metrics import BEYOND_DEMO_KEYS
-from genil.results import load_points, load_runs, read_table, table_path
-from genil.reward import RewardModel, make_reward_net
-from genil.rl import TrainedPolicy, evaluate, train_policy
-from genil.runner import RunSpec, execute
-from genil.seeding import child_seed, derive_seed, make_rng
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.data import Demonstrations, StateOnlyDemos
+from genil.core.metrics import BEYOND_DEMO_KEYS
+from genil.core.reward import RewardModel, make_reward_net
+from genil.core.tasks import get_task
+from genil.infra.errors import GenilError
+from genil.infra.results import load_points, load_runs, read_table, table_path
+from genil.infra.seeding import child_seed, derive_seed, make_rng
+from genil.methods.base import CALIBRATION, REGISTRY, get_method
+from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
+from genil.pipeline.demos import demos_dir, load_or_create_demos
+from genil.pipeline.grid import GridOptions, expand, run_grid
+from genil.pipeline.rl import TrainedPolicy, evaluate, train_policy
+from genil.pipeline.run_spec import RunSpec
+from genil.pipeline.runner import execute
 
 METHODS = ("genil", "trex", "drex", "bc")
 
@@ -180,7 +181,7 @@ def test_atari_runs_all_four_methods_end_to_end(breakout_demos, cache_dir, tmp_p
 
 
 def test_normalised_score_compares_over_the_evaluation_horizon(halfcheetah_demos):
-    from genil.runner import demo_returns
+    from genil.pipeline.rows import demo_returns
 
     bad, good = halfcheetah_demos.trajectories[0], halfcheetah_demos.trajectories[1]
     assert demo_returns(halfcheetah_demos, None) == (bad.episode_return, good.episode_return)
@@ -191,8 +192,8 @@ def test_normalised_score_compares_over_the_evaluation_horizon(halfcheetah_demos
 def test_distributed_grid_pulls_every_cell_once_from_a_shared_study(halfcheetah_demos, cache_dir, tmp_path):
     import optuna
 
-    from genil.grid import run_grid_distributed
-    from genil.studies import resolve_storage
+    from genil.infra.studies import resolve_storage
+    from genil.pipeline.grid import run_grid_distributed
 
     specs = expand(["halfcheetah"], ["trex", "bc"], [0, 1], "smoke")
     options = GridOptions(stage="extrapolation", results_dir=tmp_path / "results", cache_dir=cache_dir, quiet=True)

@@ -7,9 +7,9 @@ import json
 import torch
 
 from ablations import policy_settings
-from genil.reports import unit_means
-from genil.results import load_runs
-from genil.reward import RewardModel
+from genil.core.reward import RewardModel
+from genil.infra.results import load_runs
+from genil.views.reports import unit_means
 
 
 def test_settings_run_and_the_summary_is_the_tables_unit_means(halfcheetah_demos, cache_dir, tmp_path, capsys):

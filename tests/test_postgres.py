@@ -25,13 +25,13 @@ from optuna.trial import TrialState
 from test_sweep import FAST, ROOT, STUDY, _env, _fake_context, _fake_score, _finished, _worker, kill_mid_trial
 
 from ablations import sweep
-from genil import db
 from genil.cli import main as genil_main
-from genil.errors import GenilError
-from genil.grid import GridOptions, expand, run_grid
-from genil.progress import make_log
-from genil.results import RUN_KEY, read_table, table_path
-from genil.studies import resolve_storage, storage_connection
+from genil.infra import db
+from genil.infra.errors import GenilError
+from genil.infra.progress import make_log
+from genil.infra.results import RUN_KEY, read_table, table_path
+from genil.infra.studies import resolve_storage, storage_connection
+from genil.pipeline.grid import GridOptions, expand, run_grid
 
 
 def _fresh_cache(path: Path) -> Path:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from genil.data import DemoSet, Trajectory
-from genil.probes import probe_metrics, probe_results, probe_rollouts
-from genil.tasks import get_task
+from genil.core.data import DemoSet, Trajectory
+from genil.core.tasks import get_task
+from genil.pipeline.probes import probe_metrics, probe_results, probe_rollouts
 
 
 def _constant(value: float, length: int = 10, reward: float = 0.5) -> Trajectory:

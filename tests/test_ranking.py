@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from genil.errors import ConfigError, DataError
-from genil.ranking import (
+from genil.core.ranking import (
     RankedSet,
     RankedTrajectory,
     SnippetConfig,
     SnippetPairs,
     sample_snippet_pairs,
 )
+from genil.infra.errors import ConfigError, DataError
 
 
 def _varied_set(lengths=(400, 350, 500, 120, 60), seed=0) -> RankedSet:

@@ -4,7 +4,7 @@ The floors live in ``tests/regression_floors.toml`` (how they were chosen is
 written there) and are refreshed only by ``python tests/refresh_floors.py
 --write``. The fixtures are ``tests/data/*_smoke_demos.npz``, checksummed in
 ``tests/data/manifest.json``. Every measurement is a fresh run through
-:func:`genil.runner.execute` with the fixture pre-seeded in the demo cache.
+:func:`genil.pipeline.runner.execute` with the fixture pre-seeded in the demo cache.
 
 The sabotage tests break the learner (loss labels flipped; ranks shuffled
 among the ranked trajectories; reward optimiser learning rate forced to 0) and
@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 import regression_guard as guard
 
-from genil.config import preset
-from genil.data import DemoSet
-from genil.demos import demos_key
-from genil.tasks import get_task
+from genil.configuration.config import preset
+from genil.core.data import DemoSet
+from genil.core.tasks import get_task
+from genil.pipeline.demos import demos_key
 
 FLOORS = guard.load_floors()
 ENTRIES = guard.floor_entries(FLOORS)

@@ -36,10 +36,11 @@ import regression_guard as guard
 import torch
 from stable_baselines3 import PPO
 
-from genil.data import DemoSet
-from genil.results import POINT_COLUMNS, POINTS_FILE, RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
-from genil.reward import RewardModel
-from genil.runner import RunSpec, execute, resolve_run
+from genil.core.data import DemoSet
+from genil.core.reward import RewardModel
+from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
+from genil.pipeline.run_spec import RunSpec, resolve_run
+from genil.pipeline.runner import execute
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK = "halfcheetah"
@@ -198,7 +199,7 @@ import sys
 import numpy as np
 import pandas as pd
 
-from genil.results import RUN_COLUMNS, RUN_KEY, upsert
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, upsert
 
 
 def rows(n, version):

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 
 from genil.cli import main
-from genil.errors import DataError
-from genil.leaderboard import write_leaderboard
-from genil.reports import comparison_paths, fmt, write_comparison
-from genil.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.infra.errors import DataError
+from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.views.leaderboard import write_leaderboard
+from genil.views.reports import comparison_paths, fmt, write_comparison
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,4 +1,4 @@
-"""Reward nets, the batched T-REX loss and its trainer (genil/reward/)."""
+"""Reward nets, the batched T-REX loss and its trainer (genil/core/reward/)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from genil.errors import ConfigError, DataError
-from genil.ranking import RankedSet, RankedTrajectory, SnippetConfig, SnippetPairs, sample_snippet_pairs
-from genil.reward import (
+from genil.core.ranking import RankedSet, RankedTrajectory, SnippetConfig, SnippetPairs, sample_snippet_pairs
+from genil.core.reward import (
     CnnReward,
     MlpReward,
     RewardConfig,
@@ -28,6 +27,7 @@ from genil.reward import (
     trex_loss,
     unique_with_inverse,
 )
+from genil.infra.errors import ConfigError, DataError
 
 REPO = Path(__file__).resolve().parents[1]
 DIM = 6
@@ -248,7 +248,7 @@ def test_bfloat16_step_is_close_to_float32(clusters, kind):
 
 def test_auto_precision_is_resolved_and_reported(clusters):
     ranked, pairs, _ = clusters
-    from genil.reward import cpu_has_amx
+    from genil.core.reward import cpu_has_amx
 
     assert RewardConfig().precision == "float32"  # the default: the same numbers on every CPU
     auto = small_mlp_config(epochs=1, precision="auto")
@@ -538,8 +538,8 @@ MEMORY_SCRIPT = textwrap.dedent(
     import resource, sys
     import numpy as np, torch
     torch.set_num_threads(2)
-    from genil.ranking import RankedSet, SnippetConfig, sample_snippet_pairs
-    from genil.reward import RewardConfig, train_reward
+    from genil.core.ranking import RankedSet, SnippetConfig, sample_snippet_pairs
+    from genil.core.reward import RewardConfig, train_reward
 
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, size=(1000, 84, 84, 4), dtype=np.uint8) for _ in range(14)]

@@ -5,13 +5,13 @@ import pytest
 import torch
 from stable_baselines3.common.vec_env import VecNormalize
 
-import genil.rl as rl
-from genil.config import preset
-from genil.errors import ConfigError
-from genil.reward import RewardConfig, RewardModel
-from genil.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate
-from genil.rollouts import record_episodes
-from genil.tasks import get_task
+import genil.pipeline.rl as rl
+from genil.configuration.config import preset
+from genil.core.reward import RewardConfig, RewardModel
+from genil.core.tasks import get_task
+from genil.infra.errors import ConfigError
+from genil.pipeline.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate
+from genil.pipeline.rollouts import record_episodes
 
 
 def _step(wrapped, n_steps, action):
@@ -291,7 +291,7 @@ def test_a_reloaded_model_and_its_statistics_evaluate_like_the_trained_one(tmp_p
 
 
 def test_observation_normalisation_is_refused_on_atari():
-    from genil.config import with_overrides
+    from genil.configuration.config import with_overrides
 
     with pytest.raises(ConfigError, match="policy.normalize_observations is for MuJoCo"):
         with_overrides(preset("smoke", "breakout"), ["policy.normalize_observations=true"])

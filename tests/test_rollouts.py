@@ -1,10 +1,10 @@
-"""The SB3 glue: PPO progress lines go through genil.progress, one per update and one at the end."""
+"""The SB3 glue: PPO progress lines go through genil.infra.progress, one per update and one at the end."""
 
 import itertools
 from types import SimpleNamespace
 
-import genil.progress as progress
-from genil.rollouts import progress_callback
+import genil.infra.progress as progress
+from genil.pipeline.rollouts import progress_callback
 
 
 def test_progress_callback_logs_each_update_once_and_the_end_once(monkeypatch):

@@ -1,4 +1,4 @@
-"""Tests for genil.stats and genil.significance: tests, effect sizes, bootstrap intervals, verdicts."""
+"""Tests for genil.estimators.stats and genil.estimators.significance: tests, effect sizes, bootstrap intervals, verdicts."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil.errors import ConfigError, DataError
-from genil.significance import compare_by_task, compare_samples, holm_correct, verdict
-from genil.stats import (
+from genil.estimators.significance import compare_by_task, compare_samples, holm_correct, verdict
+from genil.estimators.stats import (
     bootstrap_ci,
     cliffs_delta,
     cohens_d,
@@ -19,6 +18,7 @@ from genil.stats import (
     stratified_bootstrap_ci,
     stratified_probability_of_improvement,
 )
+from genil.infra.errors import ConfigError, DataError
 
 
 @pytest.fixture

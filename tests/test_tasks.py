@@ -2,8 +2,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from genil.errors import GenilError
-from genil.tasks import ATARI_FRAME_SKIP, TASKS, get_task
+from genil.core.tasks import ATARI_FRAME_SKIP, TASKS, get_task
+from genil.infra.errors import GenilError
 
 
 def test_registry_has_the_five_tasks():

@@ -18,12 +18,11 @@ from ablations.sweep.report import summarise_study, trial_rows, write_summary, w
 from ablations.sweep.space import DEFAULT_PARAMS, Param, known_params, parse_space, searched_fields
 from ablations.sweep.study import context_from_study, open_sweep_study
 from ablations.sweep.workers import run_worker, stale_retry
-from genil.arguments import TASK_NAMES, Parser, add_run_options, add_tasks, default_cache
 from genil.cli import guarded
-from genil.errors import ConfigError, GenilError
-from genil.progress import Log, make_log
-from genil.runner import RunSpec
-from genil.studies import (
+from genil.configuration.arguments import TASK_NAMES, Parser, add_run_options, add_tasks, default_cache
+from genil.infra.errors import ConfigError, GenilError
+from genil.infra.progress import Log, make_log
+from genil.infra.studies import (
     STALE_AFTER_BEATS,
     check_heartbeat,
     optuna_beats,
@@ -33,6 +32,7 @@ from genil.studies import (
     storage_connection,
     storage_file,
 )
+from genil.pipeline.run_spec import RunSpec
 
 DEFAULT_STUDY_NAME = "genil-sweep-{task}-{objective}-{preset}"
 
@@ -103,7 +103,7 @@ def _validate(args: argparse.Namespace) -> None:
 
 def _prepare_demos(ctx: SweepContext, cache_dir: Path, log: Log, heldout: int) -> None:
     """Train / record the demos of every demonstrator the trial and held-out seeds learn from, before any trial."""
-    from genil.demos import load_or_create_demos
+    from genil.pipeline.demos import load_or_create_demos
 
     config = RunSpec(ctx.task, METHOD, 0, ctx.preset, ctx.base_overrides).config()
     seeds = [*ctx.seeds, *heldout_seeds(heldout)]
@@ -159,7 +159,7 @@ def _sweep(args: argparse.Namespace, mode: str, space: dict[str, Param], log: Lo
             log(f"sweep {task}: study complete; this worker ran {report.ran} trial(s) in "
                 f"{timedelta(seconds=round(time.perf_counter() - started))}")
         # Every worker ends here once the study is complete; on one host the first does the check, the rest reuse it.
-        from genil.store import locked
+        from genil.infra.store import locked
 
         with locked(Path(args.results_dir) / "sweeps" / args.preset / f"heldout-{name}"):
             heldout_check(study, ctx, n_heldout, log)

@@ -12,9 +12,9 @@ from optuna.trial import TrialState
 
 from ablations.sweep.objective import METHOD, Evaluator, SweepContext
 from ablations.sweep.space import variant_name
-from genil.errors import ConfigError
-from genil.progress import Log
-from genil.runner import RunSpec
+from genil.infra.errors import ConfigError
+from genil.infra.progress import Log
+from genil.pipeline.run_spec import RunSpec
 
 HELDOUT_SEED_BASE = 1000
 DEFAULT_HELDOUT_SEEDS = 5

@@ -16,10 +16,10 @@ import pandas as pd
 from optuna.trial import TrialState
 
 from ablations.sweep.space import Param, params_to_overrides, sample_genil_params, space_to_dict, variant_name
-from genil.errors import ConfigError
-from genil.progress import Log
-from genil.runner import RunSpec
-from genil.studies import Heartbeat, mark_worker
+from genil.infra.errors import ConfigError
+from genil.infra.progress import Log
+from genil.infra.studies import Heartbeat, mark_worker
+from genil.pipeline.run_spec import RunSpec
 
 METHOD = "genil"
 OBJECTIVES = ("extrapolation", "policy")
@@ -40,8 +40,8 @@ def objective_value(rows: pd.DataFrame, objective: str) -> float:
 
 
 def make_evaluator(objective: str, results_dir: Path, cache_dir: Path, command: str = "", quiet: bool = True) -> Evaluator:
-    """The real evaluation: :func:`genil.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
-    from genil.runner import execute
+    """The real evaluation: :func:`genil.pipeline.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
+    from genil.pipeline.runner import execute
 
     stage = "extrapolation" if objective == "extrapolation" else "policy"
 
@@ -114,7 +114,7 @@ def evaluate_trial(trial: optuna.Trial, ctx: SweepContext) -> float:
 class TrialObjective:
     """The function :meth:`optuna.study.Study.optimize` calls for each trial of one worker.
 
-    ``heartbeat``: seconds between this worker's own beats (:class:`genil.studies.Heartbeat`),
+    ``heartbeat``: seconds between this worker's own beats (:class:`genil.infra.studies.Heartbeat`),
     or None where the storage's Optuna heartbeat shows that the trial is alive.
     After a trial another worker failed as stale, :attr:`lost` holds its number; :attr:`current` is the
     number of the trial started last.

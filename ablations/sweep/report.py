@@ -16,7 +16,7 @@ from optuna.trial import FrozenTrial, TrialState
 from ablations.sweep.heldout import HELDOUT_SEED_BASE, format_value, seed_range
 from ablations.sweep.objective import SweepContext
 from ablations.sweep.space import PARAMETERS, format_params
-from genil.studies import optuna_experimental
+from genil.infra.studies import optuna_experimental
 
 TRIALS_FILE = "sweep_trials.parquet"
 TRIAL_COLUMNS = (
@@ -75,7 +75,7 @@ def trial_rows(study: optuna.Study, ctx: SweepContext) -> pd.DataFrame:
 
 
 def write_trial_table(results_dir: Path, preset: str, frames: Sequence[pd.DataFrame]) -> Path:
-    from genil.results import upsert
+    from genil.infra.results import upsert
 
     path = Path(results_dir) / preset / TRIALS_FILE
     frames = [f for f in frames if not f.empty]
@@ -181,7 +181,7 @@ def summary_markdown(summaries: Sequence[TaskSummary], objective: str, preset: s
 
 
 def importance_figure(summaries: Sequence[TaskSummary], path: Path, objective: str, preset: str) -> Path | None:
-    from genil.store import atomic_write
+    from genil.infra.store import atomic_write
 
     with_data = [s for s in summaries if s.importance]
     if not with_data:
@@ -211,7 +211,7 @@ def importance_figure(summaries: Sequence[TaskSummary], path: Path, objective: s
 
 def write_summary(results_dir: Path, preset: str, objective: str,
                   summaries: Sequence[TaskSummary]) -> tuple[str, Path, Path | None]:
-    from genil.store import write_text
+    from genil.infra.store import write_text
 
     directory = Path(results_dir) / preset
     text = summary_markdown(summaries, objective, preset)

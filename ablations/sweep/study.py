@@ -10,8 +10,8 @@ from optuna.trial import FrozenTrial, TrialState
 
 from ablations.sweep.objective import SweepContext
 from ablations.sweep.space import space_from_dict
-from genil.errors import GenilError
-from genil.seeding import derive_seed
+from genil.infra.errors import GenilError
+from genil.infra.seeding import derive_seed
 
 STUDY_ATTR = "genil_sweep"
 

@@ -4,7 +4,7 @@ Trials run through :meth:`optuna.study.Study.optimize`, so on an RDB storage
 opened with a heartbeat Optuna itself beats for the running trial and fails
 the stale trials of dead workers; on a journal (Optuna 5.1's journal backend
 has no heartbeat) and in memory the worker beats itself and watches the
-others (:class:`genil.studies.StaleWatch`). Either way a stale trial's
+others (:class:`genil.infra.studies.StaleWatch`). Either way a stale trial's
 parameters are queued again (Optuna's ``RetryHeartbeatStaleTrialCallback``).
 """
 
@@ -22,8 +22,8 @@ from optuna.trial import FrozenTrial, TrialState
 
 from ablations.sweep.objective import FINISHED, LIVE, SurplusTrial, SweepContext, TrialObjective
 from ablations.sweep.space import format_params
-from genil.progress import Log
-from genil.studies import STALE_AFTER_BEATS, StaleCallback, StaleWatch, optuna_experimental
+from genil.infra.progress import Log
+from genil.infra.studies import STALE_AFTER_BEATS, StaleCallback, StaleWatch, optuna_experimental
 
 
 @dataclass
@@ -51,7 +51,7 @@ def run_worker(study: optuna.Study, ctx: SweepContext, n_trials: int, log: Log, 
     """Run trials of ``study`` until ``n_trials`` are finished (COMPLETE or PRUNED) across all workers.
 
     ``storage_beats``: the storage is an RDB opened with
-    ``genil.studies.resolve_storage(url, heartbeat=heartbeat, on_stale=stale_retry(...))``,
+    ``genil.infra.studies.resolve_storage(url, heartbeat=heartbeat, on_stale=stale_retry(...))``,
     whose Optuna heartbeat shows which trials are alive; otherwise this worker
     beats every ``heartbeat`` seconds itself. A worker whose last slots are
     taken by other workers' running trials waits (checking every ``poll``

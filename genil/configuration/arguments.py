@@ -1,0 +1,118 @@
+"""Command-line arguments shared by every entry point, declared once.
+
+``python -m genil``, the ablations and ``python -m paper_figures`` take the
+same ``--preset``, ``--results-dir``, ``--cache-dir``, ``--torch-threads`` and
+``--quiet``. Names with a fixed set of values (preset, task, method, stage)
+are checked while parsing by :func:`one_of`, which works like argparse's
+``choices=`` but words the error like every other one (``unknown task
+'walker' (did you mean ...); choose one of: ...``); :class:`Parser` turns any
+usage error into one ``error:`` line and exit status 2. Light on purpose:
+parsing arguments imports neither torch nor gymnasium.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from genil.configuration.registry import PRESETS, REGISTRY
+from genil.infra.devices import DEVICE_VARIABLE, DEVICES
+from genil.infra.errors import GenilError, unknown_name
+
+DEFAULT_RESULTS = Path("results")
+TASK_NAMES = ("halfcheetah", "hopper", "breakout", "beamrider", "spaceinvaders")
+"""The tasks of :data:`genil.core.tasks.TASKS` (a test keeps the two equal), here so parsing needs no gymnasium."""
+
+
+STAGES = ("extrapolation", "policy", "all")
+
+
+class UsageError(GenilError):
+    """A command line argparse rejects (a missing, unknown or malformed argument)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors raise :class:`UsageError` (one ``error:`` line, exit 2)."""
+
+    def error(self, message: str):  # noqa: D102 - argparse's hook
+        raise UsageError(message)
+
+
+def one_of(kind: str, known: Callable[[], Sequence[str]]) -> Callable[[str], str]:
+    """An argparse ``type=`` that accepts only ``known()`` names (read when parsing, so late registrations count)."""
+
+    def check(name: str) -> str:
+        if name not in known():
+            raise argparse.ArgumentTypeError(unknown_name(kind, name, known()))
+        return name
+
+    check.__name__ = kind  # argparse names the type in some messages
+    return check
+
+
+def default_cache() -> Path:
+    return Path(os.environ.get("GENIL_CACHE_DIR", Path.home() / ".cache" / "genil-bench"))
+
+
+def _listing(names: Sequence[str], help: str) -> str:
+    return " | ".join(names) + (f"; {help}" if help else "")
+
+
+def add_preset(parser: argparse.ArgumentParser, default: str = "smoke") -> None:
+    parser.add_argument("--preset", default=default, type=one_of("preset", lambda: PRESETS),
+                        help=f"{' | '.join(PRESETS)} (default: {default})")
+
+
+def add_results_dir(parser: argparse.ArgumentParser, default: Path | None = DEFAULT_RESULTS,
+                    help: str = "tidy results tables (default: results/)") -> None:
+    parser.add_argument("--results-dir", type=Path, default=default, help=help)
+
+
+def add_cache_dir(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="demonstrators, demos, run directories (default: $GENIL_CACHE_DIR or ~/.cache/genil-bench)")
+
+
+def add_torch_threads(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per process (default: 1)")
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def add_device(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--device", default=None, type=one_of("device", lambda: DEVICES),
+                        help=f"{' | '.join(DEVICES)}: where torch computes (reward learning, PPO, BC); auto is cuda "
+                             f"where torch sees a GPU (default: ${DEVICE_VARIABLE}, else auto)")
+
+
+def add_run_options(parser: argparse.ArgumentParser, preset: str = "smoke") -> None:
+    """What every command that runs something takes: preset, results and cache dirs, torch threads, quiet."""
+    add_preset(parser, preset)
+    add_results_dir(parser)
+    add_cache_dir(parser)
+    add_torch_threads(parser)
+    add_quiet(parser)
+
+
+def add_tasks(parser: argparse.ArgumentParser, flag: str = "--tasks", help: str = "", **kwargs) -> None:
+    """``--task`` (one) or ``--tasks`` (several), checked against the known tasks."""
+    if flag == "--tasks":
+        kwargs.setdefault("nargs", "+")
+    parser.add_argument(flag, type=one_of("task", lambda: TASK_NAMES), help=_listing(TASK_NAMES, help), **kwargs)
+
+
+def add_methods(parser: argparse.ArgumentParser, flag: str = "--methods", help: str = "", **kwargs) -> None:
+    """``--method`` (one) or ``--methods`` (several) of the registry."""
+    if flag == "--methods":
+        kwargs.setdefault("nargs", "+")
+    parser.add_argument(flag, type=one_of("method", lambda: list(REGISTRY)),
+                        help=_listing(list(REGISTRY), help), **kwargs)
+
+
+def add_stage(parser: argparse.ArgumentParser, default: str) -> None:
+    parser.add_argument("--stage", default=default, type=one_of("stage", lambda: STAGES),
+                        help=f"{' | '.join(STAGES)} (default: {default})")

@@ -1,0 +1,350 @@
+"""Frozen, validated configuration and the three scale presets.
+
+An :class:`ExperimentConfig` is everything one run needs besides the task,
+method and seed. It is built from a preset (``smoke``, ``small``, ``paper``)
+for a task's domain, optionally changed with ``section.field=value``
+overrides (typed by the dataclass annotations; nothing is ``eval``-ed), and
+saved as JSON beside every result.
+
+Checkpoints are counted in PPO updates (one update = ``n_envs * n_steps``
+environment steps), as in the paper: "checkpointed every 20 training steps",
+demos from checkpoints 40 and 220 (MuJoCo) or 400 and 1000 (Atari).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import typing
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from genil.configuration.dataclass_io import field_values, parse_value, to_plain
+from genil.configuration.presets import preset_values
+from genil.configuration.registry import REGISTRY, method_class
+from genil.core.ranking import SnippetConfig
+from genil.core.reward import RewardConfig
+from genil.core.tasks import get_task
+from genil.infra.checks import bounded, check_fields
+from genil.infra.errors import ConfigError, require
+
+MIN_EVALUATION_STEPS = 10
+
+
+REWARD_SCALINGS = ("return_std", "step_std_clip", "none")
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn)."""
+
+    n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")
+    batch_size: int = bounded(64, ge=2, why="(SB3 normalises advantages per batch)")
+    n_epochs: int = bounded(10, ge=1)
+    learning_rate: float = bounded(3e-4, gt=0)
+    gamma: float = bounded(0.99, gt=0, le=1)
+    gae_lambda: float = bounded(0.95, ge=0, le=1)
+    clip_range: float = bounded(0.2, gt=0)
+    ent_coef: float = bounded(0.0, ge=0)
+    log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "ppo")
+
+
+class _UpdateBudget:
+    """PPO training length of a section with ``updates``, ``n_envs`` and ``ppo``: one update = ``n_envs * n_steps``."""
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.n_envs * self.ppo.n_steps
+
+    @property
+    def timesteps(self) -> int:
+        return self.updates * self.steps_per_update
+
+
+@dataclass(frozen=True)
+class DemoConfig(_UpdateBudget):
+    """Demonstrator training and the trajectories recorded from its checkpoints.
+
+    A demonstrator is identified by (task, this config, demonstrator seed);
+    each is trained once and shared by every method, so methods are compared
+    on identical demos. Run seed ``s`` learns from demonstrator
+    ``s mod n_demonstrators`` unless one is given explicitly. Rollouts use the
+    stochastic policy. ``normalize`` wraps the demonstrator's training envs in
+    ``VecNormalize`` (observations and rewards), as OpenAI-baselines PPO does
+    on MuJoCo; its statistics are saved with every checkpoint and used, frozen,
+    for that checkpoint's rollouts (the demo files keep raw observations).
+    ``min_room_above_good``: the demonstrator report warns when the best unseen
+    trajectory's true return is below this multiple of the good demo's.
+    ``misordered``: what a demo set whose bad demo does not score below its
+    good demo does: ``error`` (refused) or ``warn`` (tiny smoke Atari
+    demonstrators, whose returns are mostly ties).
+    ``n_demonstrators``, ``min_room_above_good`` and ``misordered`` do not
+    change what one demonstrator is, so they are not part of its cache key.
+    """
+
+    n_demonstrators: int = bounded(5, ge=1)
+    n_envs: int = bounded(1, ge=1)
+    updates: int = bounded(480, ge=1)  # the paper's 1M steps are 488 updates; its last checkpoint (every 20) is 480
+    checkpoint_every: int = bounded(20, ge=1)
+    bad_checkpoint: int = 40
+    good_checkpoint: int = 220
+    unseen_checkpoints: tuple[int, ...] = (20, 60, 100, 140, 180, 260, 300, 340, 380, 420, 460, 480)
+    episodes_per_checkpoint: int = bounded(1, ge=1)
+    max_episode_steps: int | None = bounded(None, ge=1)
+    normalize: bool = True
+    min_room_above_good: float = bounded(1.0, ge=0)
+    misordered: Literal["error", "warn"] = "error"
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "demos")
+        require(
+            self.updates % self.checkpoint_every == 0,
+            "demos.updates",
+            f"must be a multiple of demos.checkpoint_every ({self.checkpoint_every}), got {self.updates}",
+        )
+        require(
+            self.bad_checkpoint < self.good_checkpoint,
+            "demos.bad_checkpoint",
+            f"must be earlier than demos.good_checkpoint ({self.bad_checkpoint} >= {self.good_checkpoint})",
+        )
+        named = [("bad_checkpoint", self.bad_checkpoint), ("good_checkpoint", self.good_checkpoint)]
+        named += [(f"unseen_checkpoints[{i}]", c) for i, c in enumerate(self.unseen_checkpoints)]
+        for name, value in named:
+            require(
+                0 <= value <= self.updates and value % self.checkpoint_every == 0,
+                f"demos.{name}",
+                f"must be a multiple of demos.checkpoint_every ({self.checkpoint_every}) in 0..{self.updates}, got {value}",
+            )
+        require(
+            not {self.bad_checkpoint, self.good_checkpoint} & set(self.unseen_checkpoints),
+            "demos.unseen_checkpoints",
+            "must not contain the bad or good demo checkpoint",
+        )
+        require(len(self.unseen_checkpoints) >= 3, "demos.unseen_checkpoints", "needs at least 3 checkpoints")
+        require(
+            len(set(self.unseen_checkpoints)) == len(self.unseen_checkpoints),
+            "demos.unseen_checkpoints",
+            f"must not repeat a checkpoint (copies would be scored as different trajectories), got {self.unseen_checkpoints}",
+        )
+
+    @property
+    def checkpoints(self) -> tuple[int, ...]:
+        """Every checkpoint that is saved: 0, checkpoint_every, ..., up to ``updates``."""
+        return tuple(range(0, self.updates + 1, self.checkpoint_every))
+
+
+@dataclass(frozen=True)
+class PolicyConfig(_UpdateBudget):
+    """PPO on a learned reward, evaluated on the true return.
+
+    ``n_models`` PPO policies are trained per learned reward (the paper's
+    "five models in each trial"). ``reward_scaling`` (see :mod:`genil.pipeline.rl`):
+    ``return_std`` divides the learned reward by a running std of its
+    discounted return; ``step_std_clip`` divides each ensemble member's reward
+    by its own running per-step std and clips it to +-10 (the T-REX reference
+    code's wrapper); ``none`` leaves it as learned. After scaling,
+    ``control_cost_weight`` adds ``-w * ||a||^2`` on MuJoCo tasks (as the
+    T-REX reference code does; 0, off, by default so the policy sees only
+    what was learned from observations) and ``alive_bonus`` is added to every
+    step's reward (0 by default). ``normalize_observations`` (MuJoCo only)
+    gives the policy running-normalised observations (the reward net still
+    sees raw states); off in the dataclass and at ``smoke``, on for MuJoCo at
+    ``small`` and ``paper`` (as in the T-REX/GenIL reference code; measured by
+    ``python -m ablations.policy_settings``).
+    """
+
+    updates: int = bounded(480, ge=1)
+    n_envs: int = bounded(1, ge=1)
+    n_models: int = bounded(5, ge=1)
+    eval_episodes: int = bounded(10, ge=1)
+    reward_scaling: str = bounded("return_std", choices=REWARD_SCALINGS)
+    control_cost_weight: float = bounded(0.0, ge=0)
+    alive_bonus: float = bounded(0.0)
+    normalize_observations: bool = False
+    max_episode_steps: int | None = bounded(None, ge=MIN_EVALUATION_STEPS,
+                                            why="(a shorter evaluation measures next to nothing)")
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "policy")
+
+
+CORE_SECTIONS: dict[str, type] = {
+    "demos": DemoConfig, "snippets": SnippetConfig, "reward": RewardConfig, "policy": PolicyConfig,
+}
+"""The sections every run has; the registered methods add their own (:func:`section_types`)."""
+
+
+def method_sections() -> dict[str, type]:
+    """``section -> config dataclass`` declared by the registered methods (their ``config_sections``).
+
+    Two methods may declare one section (D-REX reads BC's ``bc``) only with the same class.
+    """
+    sections: dict[str, type] = {}
+    for name in REGISTRY:
+        for section, cls in getattr(method_class(name), "config_sections", {}).items():
+            if section in CORE_SECTIONS or section in ("preset", "task"):
+                raise ConfigError(f"method {name!r} declares config section {section!r}, which the core owns; rename it")
+            if sections.setdefault(section, cls) is not cls:
+                raise ConfigError(f"method {name!r} declares config section {section!r} as {cls.__name__}, "
+                                  f"another method as {sections[section].__name__}; share one class or rename it")
+    return sections
+
+
+def section_types() -> dict[str, type]:
+    """Every section of an :class:`ExperimentConfig`: the core's, then the methods'."""
+    return {**CORE_SECTIONS, **method_sections()}
+
+
+class Sections(Mapping):
+    """A read-only ``name -> section`` mapping (picklable, unlike ``types.MappingProxyType``)."""
+
+    def __init__(self, sections: Mapping[str, Any]):
+        self._sections = dict(sections)
+
+    def __getitem__(self, name: str) -> Any:
+        return self._sections[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._sections)
+
+    def __len__(self) -> int:
+        return len(self._sections)
+
+    def __repr__(self) -> str:
+        return f"Sections({self._sections!r})"
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The resolved configuration of one run (besides task, method and seed).
+
+    The core sections are fields; ``methods`` holds the sections the registered
+    methods own (``genetic``, ``bc``, ``drex``, ...), read as attributes too
+    (``config.genetic``). Serialised flat: ``{"preset", "task", "demos", ...,
+    "genetic", "bc", ...}``.
+    """
+
+    preset: str
+    task: str
+    demos: DemoConfig
+    snippets: SnippetConfig
+    reward: RewardConfig
+    policy: PolicyConfig
+    methods: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        task = get_task(self.task)
+        for name, section in self.methods.items():
+            if name in CORE_SECTIONS or not dataclasses.is_dataclass(section):
+                raise ConfigError(f"config section {name!r} must be a method's config dataclass, got {section!r}")
+        object.__setattr__(self, "methods", Sections(self.methods))
+        require(
+            not (self.demos.normalize and task.domain == "atari"),
+            "demos.normalize",
+            "is for state-vector (MuJoCo) tasks; set demos.normalize=false for Atari",
+        )
+        require(
+            not (self.policy.normalize_observations and task.domain == "atari"),
+            "policy.normalize_observations",
+            f"is for MuJoCo state vectors, not {self.task}'s Atari frames; leave it false",
+        )
+
+    def __getattr__(self, name: str) -> Any:
+        # Only called for names that are not fields; while unpickling, before the fields exist, say no plainly.
+        methods = self.__dict__.get("methods")
+        if methods is None or name.startswith("__"):
+            raise AttributeError(name)
+        if name in methods:
+            return methods[name]
+        raise AttributeError(f"config has no section {name!r} (sections: {', '.join(self.sections())})")
+
+    def sections(self) -> dict[str, Any]:
+        """``name -> section`` for the core's and the methods' sections."""
+        return {**{name: getattr(self, name) for name in CORE_SECTIONS}, **self.methods}
+
+    def section(self, name: str) -> Any:
+        return getattr(self, name)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ExperimentConfig:
+        """A stored (complete) config; a missing or unknown field is a :class:`ConfigError`."""
+        return _experiment_from_dict(data, defaults=False)
+
+
+def preset(name: str, task_name: str) -> ExperimentConfig:
+    """The named preset resolved for a task's domain."""
+    return resolve_config(name, task_name)
+
+
+def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
+    """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
+    data = _apply_overrides(preset_values(preset_name, task_name), overrides)
+    return _experiment_from_dict(data, defaults=True)
+
+
+def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
+    """``config`` with ``section.field=value`` strings applied (see :func:`_apply_overrides`)."""
+    return ExperimentConfig.from_dict(_apply_overrides(to_dict(config), overrides))
+
+
+def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:
+    """Apply ``section.field=value`` (or ``section.sub.field=value``) strings to a config dict (a new one).
+
+    Values are parsed by the field's annotated type: int, float, bool
+    (true/false/1/0), str, ``None``/``none`` for optional fields, and
+    comma-separated tuples. Unknown names raise :class:`ConfigError`.
+    """
+    data = copy.deepcopy(data)
+    sections = section_types()
+    given: dict[str, str] = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key, raw = key.strip(), raw.strip()
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
+        if key in given:  # which one wins would depend on the order, and the variant label hides it
+            raise ConfigError(f"override {key} is given twice ({given[key]!r} and {raw!r}); give it once")
+        given[key] = raw
+        path = key.split(".")
+        if path[0] not in sections:
+            raise ConfigError(f"override {key!r}: config has no section {path[0]!r} (sections: {', '.join(sections)})")
+        if len(path) == 1:
+            raise ConfigError(f"override {key!r}: {path[0]!r} is a section; name a field, e.g. {path[0]}.<field>=value")
+        cls: Any = sections[path[0]]
+        node = data.setdefault(path[0], {})
+        for depth, name in enumerate(path[1:], start=1):
+            hints = typing.get_type_hints(cls)
+            if name not in hints:
+                known = ", ".join(f.name for f in dataclasses.fields(cls))
+                raise ConfigError(f"override {key!r}: {'.'.join(path[:depth])} has no field {name!r} (fields: {known})")
+            if depth == len(path) - 1:
+                node[name] = parse_value(raw, hints[name], key)
+            else:
+                cls = hints[name]
+                if not dataclasses.is_dataclass(cls):
+                    raise ConfigError(f"override {key!r}: {name!r} is a value, not a section")
+                node = node.setdefault(name, {})
+    return data
+
+
+def to_dict(obj: Any) -> Any:
+    """``obj`` as plain JSON-able data; an :class:`ExperimentConfig` flat (its method sections beside the core's)."""
+    if isinstance(obj, ExperimentConfig):
+        return {"preset": obj.preset, "task": obj.task, **{n: to_plain(v) for n, v in obj.sections().items()}}
+    return to_plain(obj)
+
+
+def _experiment_from_dict(data: Any, *, defaults: bool) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from its flat dict; the method sections go into ``methods``."""
+    kwargs = field_values({"preset": str, "task": str, **section_types()}, data, "config", defaults=defaults)
+    methods = {name: kwargs.pop(name) for name in list(kwargs) if name not in ("preset", "task", *CORE_SECTIONS)}
+    return ExperimentConfig(**kwargs, methods=methods)

@@ -1,0 +1,369 @@
+"""The run grid: many (task, method, demonstrator, seed) runs, locally in parallel or on many machines.
+
+Locally, ``run_grid`` first makes every demo set the grid needs (each
+demonstrator once, in ``jobs`` processes), then runs the cells in
+``jobs`` worker processes (forkserver; one torch thread each unless told
+otherwise). A failed cell does not stop the others; the failures are
+reported together at the end.
+
+Across machines, ``run_grid_distributed`` uses an Optuna study as a shared
+work queue (one enqueued trial per cell) on any RDB storage (SQLite file,
+PostgreSQL, MySQL) or journal file: every worker started with the same
+``--storage`` and ``--study-name`` pulls cells until every cell is done. The trial's value is the number of tidy rows the cell wrote; the
+results themselves go to the results directory (give every worker the same
+shared directory, or merge the per-worker tables afterwards).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+
+from genil.configuration.config import ExperimentConfig
+from genil.core.data import DemoSet
+from genil.core.tasks import get_task
+from genil.infra.errors import GenilError
+from genil.infra.progress import Log, make_log
+from genil.infra.store import check_writable
+from genil.methods.base import get_method
+from genil.pipeline.demos import load_or_create_demos
+from genil.pipeline.imports import load_imported_demos
+from genil.pipeline.run_spec import RunSpec
+from genil.pipeline.runner import RunResult, check_stage, execute, preflight
+
+MAX_SEED = 2**63 - 1  # seeds are stored in int64 table columns
+
+
+@dataclass(frozen=True)
+class GridOptions:
+    stage: str
+    results_dir: Path
+    cache_dir: Path
+    torch_threads: int = 1
+    command: str = ""
+    quiet: bool = False
+
+    def __post_init__(self) -> None:
+        check_stage(self.stage)  # fail before the grid starts, not at its first cell
+
+
+def check_unique(flag: str, values: Sequence) -> None:
+    """Refuse a flag that lists a value twice: the same cell twice would run twice, at once with --jobs."""
+    repeated = sorted({v for v in values if list(values).count(v) > 1}, key=str)
+    if repeated:
+        raise GenilError(f"{flag} lists {', '.join(map(str, repeated))} more than once; give each once")
+
+
+def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
+           overrides: Sequence[str] = (), variant: str = "default",
+           demo_seeds: Sequence[int] | None = None, demos: str | None = None) -> list[RunSpec]:
+    """Every (task, method, demonstrator, seed) cell, validated before anything runs.
+
+    Without ``demo_seeds`` seed ``s`` learns from demonstrator ``s mod
+    demos.n_demonstrators``; with them, every demonstrator is crossed with
+    every seed. ``demos`` names an imported demo set, which is demonstrator 0.
+    """
+    for task in tasks:
+        get_task(task)
+    for method in methods:
+        get_method(method)
+    if demos is not None and demo_seeds is not None:
+        raise GenilError(f"--demos {demos} is one imported demo set; it has no demonstrator seeds to choose (drop --demo-seeds)")
+    for flag, values in (("--tasks", tasks), ("--methods", methods), ("--seeds", seeds), ("--demo-seeds", demo_seeds or ())):
+        check_unique(flag, values)
+    for seed in [*seeds, *(demo_seeds or ())]:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+            raise GenilError(f"seed {seed} is out of range; a seed must be an integer in 0..{MAX_SEED} (2^63 - 1)")
+    if not (tasks and methods and seeds) or (demo_seeds is not None and not demo_seeds):
+        raise GenilError("the grid has no runs: give at least one task, one method and one seed")
+    specs = []
+    for task in tasks:  # presets and overrides are checked here, not hours into the grid
+        config = RunSpec(task, methods[0], seeds[0], preset, tuple(overrides)).config()
+        units = ([(d, s) for d in demo_seeds for s in seeds] if demo_seeds is not None
+                 else [(0 if demos else s % config.demos.n_demonstrators, s) for s in seeds])
+        specs += [RunSpec(task, m, s, preset, tuple(overrides), variant, d, demos)
+                  for m, (d, s) in itertools.product(methods, units)]
+    return specs
+
+
+_IN_CALL = False
+"""In a worker process: whether it is running a cell (an interrupt then unwinds it) or waiting for one."""
+
+
+def _on_interrupt(signum, frame) -> None:
+    if _IN_CALL:
+        raise KeyboardInterrupt
+    os._exit(130)
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    signal.signal(signal.SIGINT, _on_interrupt)
+
+
+def _in_worker(function: Callable, *args):
+    """Run ``function(*args)`` in a pool worker; an interrupt unwinds it (its files stay whole) and ends the worker.
+
+    A worker that went on after an interrupt would start the cells queued for it; ending it breaks the pool,
+    which cancels them.
+    """
+    global _IN_CALL
+    _IN_CALL = True
+    try:
+        return function(*args)
+    except KeyboardInterrupt:
+        os._exit(130)
+    finally:
+        _IN_CALL = False
+
+
+@contextlib.contextmanager
+def _stoppable(pool: ProcessPoolExecutor) -> Iterator[None]:
+    """SIGTERM to this process stops the pool's workers as SIGINT to the process group does: each worker is
+    interrupted (and ends), then this process raises KeyboardInterrupt. A broken pool (a worker ended) is a
+    GenilError."""
+    def on_term(signum, frame) -> None:
+        for process in list(pool._processes.values()):  # the executor exposes its workers nowhere else
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGINT)
+        raise KeyboardInterrupt
+
+    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread
+    previous = signal.signal(signal.SIGTERM, on_term) if main else None
+    try:
+        yield
+    except BrokenProcessPool:
+        raise GenilError("a grid worker process ended before its cell did (interrupted or killed); finished "
+                         "cells are kept: run the same command again to resume") from None
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _execute(spec: RunSpec, options: GridOptions) -> RunResult:
+    return execute(spec, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
+                   command=options.command, quiet=options.quiet)
+
+
+def _make_demos(config: ExperimentConfig, demonstrator: int, cache_dir: Path, quiet: bool, check: bool) -> DemoSet:
+    return load_or_create_demos(config, cache_dir, make_log(quiet=quiet), demonstrator, check=check)[0]
+
+
+def make_demo_sets(requests: Sequence[tuple[ExperimentConfig, int]], cache_dir: Path, *, jobs: int = 1,
+                   torch_threads: int = 1, quiet: bool = False, check: bool = True) -> list[DemoSet]:
+    """The demo set of each (config, demonstrator), trained where missing, in ``jobs`` processes; in order."""
+    n = len(requests)
+    if jobs <= 1 or n <= 1:
+        return [_make_demos(config, d, cache_dir, quiet, check) for config, d in requests]
+    context = multiprocessing.get_context("forkserver")
+    with ProcessPoolExecutor(min(jobs, n), mp_context=context, initializer=_worker_init,
+                             initargs=(torch_threads,)) as pool, _stoppable(pool):
+        configs, demonstrators = zip(*requests, strict=True)
+        return list(pool.map(_in_worker, [_make_demos] * n, configs, demonstrators, [cache_dir] * n, [quiet] * n,
+                             [check] * n))
+
+
+def prepare_demos(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> None:
+    """Train every demonstrator the grid's cells need, each once."""
+    requests: dict[tuple, tuple[ExperimentConfig, int]] = {}
+    for spec in specs:
+        config = spec.config()
+        demonstrator = spec.resolved(config).demonstrator
+        if spec.demos is not None:  # nothing to train; a missing imported set fails here, before any cell
+            load_imported_demos(options.cache_dir, spec.task, spec.demos)
+            continue
+        requests.setdefault((spec.task, repr(config.demos), demonstrator), (config, demonstrator))
+    make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs, torch_threads=options.torch_threads,
+                   quiet=options.quiet)
+
+
+def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> list[RunResult]:
+    """Run every cell; raise one GenilError listing the failed cells, after the rest finished."""
+    check_writable(options.results_dir, "results directory")
+    check_writable(options.cache_dir, "cache directory")
+    for spec in specs:  # one clear error before any cell runs, not one per cell after hours
+        preflight(spec, options.results_dir, options.cache_dir)
+    if jobs > 1:
+        prepare_demos(specs, options, jobs)
+    if len(specs) == 1:  # a single run raises its own error, not a one-line failure list
+        return [_execute(specs[0], options)]
+    results: list[RunResult] = []
+    failures: list[str] = []
+    if jobs <= 1:
+        for spec in specs:
+            try:
+                results.append(_execute(spec, options))
+            except GenilError as error:
+                failures.append(f"{spec.label()}: {error}")
+    else:
+        context = multiprocessing.get_context("forkserver")
+        with (ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
+                                  initargs=(options.torch_threads,)) as pool, _stoppable(pool)):
+            futures = {pool.submit(_in_worker, _execute, spec, options): spec for spec in specs}
+            for future in as_completed(futures):
+                try:
+                    results.append(future.result())
+                except GenilError as error:
+                    failures.append(f"{futures[future].label()}: {error}")
+    if failures:
+        raise GenilError(f"{len(failures)} of {len(specs)} runs failed:\n  " + "\n  ".join(failures))
+    return results
+
+
+GRID_ATTR = "genil_grid"
+
+
+def _cell_trials(study) -> dict[str, list]:
+    """The study's trials per cell label (trials that lost a claim race carry no cell)."""
+    cells: dict[str, list] = {}
+    for trial in study.get_trials(deepcopy=False):
+        if "cell" in trial.user_attrs:
+            cells.setdefault(trial.user_attrs["cell"], []).append(trial)
+    return cells
+
+
+def _cell_status(trials: Sequence) -> str:
+    """``complete``, ``live`` (waiting or running), ``error: <message>`` (its last trial failed on bad input), or ``open``."""
+    from optuna.trial import TrialState
+
+    states = {t.state for t in trials}
+    if TrialState.COMPLETE in states:
+        return "complete"
+    if states & {TrialState.WAITING, TrialState.RUNNING}:
+        return "live"
+    last = max(trials, key=lambda t: t.number)
+    return f"error: {last.user_attrs['error']}" if "error" in last.user_attrs else "open"
+
+
+def _superseded(trials: Sequence, number: int) -> bool:
+    """Whether claimed trial ``number`` must not run: its cell is done, or a lower-numbered trial holds it.
+
+    Every worker applies this rule alike to the trials of one cell, so of two
+    trials of a cell enqueued twice (two workers re-enqueueing it at once)
+    exactly one runs.
+    """
+    from optuna.trial import TrialState
+
+    return any(t.state == TrialState.COMPLETE or (t.number < number and t.state in (TrialState.WAITING, TrialState.RUNNING))
+               for t in trials if t.number != number)
+
+
+def _open_grid_study(storage: str, study_name: str, identity: dict):
+    from genil.infra.studies import open_study
+
+    study = open_study(storage, study_name, direction="maximize")
+    stored = study.user_attrs.get(GRID_ATTR)
+    if stored is None:
+        study.set_user_attr(GRID_ATTR, identity)
+    elif stored != identity:
+        extra, missing = sorted(set(stored["cells"]) - set(identity["cells"])), sorted(set(identity["cells"]) - set(stored["cells"]))
+        raise GenilError(
+            f"study {study_name!r} holds another grid (stage {stored['stage']!r}, {len(stored['cells'])} cells; "
+            f"only in the study: {extra[:3]}, only in this command: {missing[:3]}, stage here {identity['stage']!r}); "
+            "repeat the study's --tasks/--methods/--seeds/--preset/--set/--stage or pass another --study-name"
+        )
+    return study
+
+
+def _run_claimed_cell(study, cells: dict[str, RunSpec], options: GridOptions, heartbeat: float, log: Log,
+                      study_name: str) -> int:
+    """Claim the next waiting cell of ``study`` and run it; returns 1 when it ran here (0: none to claim, or superseded).
+
+    A cell that fails with a user error is marked failed with its message; any other exception is raised."""
+    import optuna
+    from optuna.trial import TrialState
+
+    from genil.infra.studies import Heartbeat
+
+    trial = study.ask()
+    label = trial.user_attrs.get("cell")
+    if label is None:  # another worker claimed the last waiting cell first; this is a fresh, empty trial
+        trial.set_user_attr("surplus", True)
+        study.tell(trial, state=TrialState.FAIL)
+        return 0
+    if _superseded(_cell_trials(study).get(label, []), trial.number):
+        study.tell(trial, state=TrialState.PRUNED)
+        return 0
+    trial.suggest_categorical("cell", sorted(cells))
+    try:
+        with Heartbeat(trial, heartbeat, log):
+            result = _execute(cells[label], options)
+    except GenilError as error:
+        trial.set_user_attr("error", str(error)[:2000])
+        study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+        return 0
+    except BaseException as error:
+        trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}"[:500])
+        study.tell(trial, state=TrialState.FAIL, skip_if_finished=True)
+        raise
+    try:
+        study.tell(trial, float(len(result.rows)))
+    except optuna.exceptions.UpdateFinishedTrialError:
+        log(f"grid {study_name}: {label} was marked FAIL by another worker (its heartbeat looked stale) and "
+            "is run again there; its rows are upserted, never doubled. Raise --heartbeat if this machine is overloaded")
+    return 1
+
+
+def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage: str, study_name: str,
+                         heartbeat: float = 30.0, poll: float | None = None) -> int:
+    """Pull cells of the grid from a shared Optuna study until every cell is done; returns cells run here.
+
+    Each cell is an enqueued (WAITING) trial with user attribute ``cell``; a
+    worker claims one by moving it to RUNNING, which every storage does
+    atomically (a row lock on an RDB), so no cell runs twice. A running cell
+    beats (:class:`genil.infra.studies.Heartbeat`); a cell whose worker died is
+    failed after :data:`genil.infra.studies.STALE_AFTER_BEATS` missed beats and
+    enqueued again. A cell that fails with a user error is not retried:
+    the failures are raised together once no cell is left.
+    """
+    from optuna.trial import TrialState
+
+    from genil.infra.studies import STALE_AFTER_BEATS, StaleWatch, check_heartbeat, storage_connection
+
+    check_heartbeat(heartbeat)
+    cells = {spec.label(): spec for spec in specs}
+    check_writable(options.results_dir, "results directory")
+    for spec in specs:
+        preflight(spec, options.results_dir, options.cache_dir)
+    log = make_log(quiet=options.quiet)
+    poll = min(heartbeat, 2.0) if poll is None else poll
+    done = 0
+    with storage_connection(storage):
+        study = _open_grid_study(storage, study_name, {"cells": sorted(cells), "stage": options.stage})
+        watch = StaleWatch(STALE_AFTER_BEATS * heartbeat, log, f"grid {study_name}")
+        prepared, first = False, True
+        while True:
+            watch.check(study)
+            status = {label: _cell_status(trials) for label, trials in _cell_trials(study).items()}
+            errors = {label: s.removeprefix("error: ") for label, s in status.items() if label in cells and s.startswith("error: ")}
+            if first:  # a worker (re)started by hand retries the cells that failed: their input may be fixed now
+                errors, first = {}, False
+            open_cells = [label for label in sorted(cells) if status.get(label) != "complete" and label not in errors]
+            if not open_cells:
+                break
+            for label in open_cells:
+                if status.get(label) != "live":
+                    study.enqueue_trial({"cell": label}, user_attrs={"cell": label})
+            if not study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+                time.sleep(poll)  # the last cells run in other workers; wait in case one of them dies
+                continue
+            if not prepared:
+                prepare_demos(specs, options)
+                prepared = True
+            done += _run_claimed_cell(study, cells, options, heartbeat, log, study_name)
+    if errors:
+        raise GenilError(f"{len(errors)} of {len(cells)} cells failed:\n  "
+                         + "\n  ".join(f"{label}: {message}" for label, message in sorted(errors.items())))
+    return done

@@ -1,0 +1,184 @@
+"""The pre-specified analysis: a committed plan file (``results/<preset>/analysis.toml``) and its one report.
+
+A plan names, before the rows exist, the method, the comparisons (the other
+method and its metrics), the tasks, the demonstrators whose rows count, the
+test (paired t over demonstrators, :mod:`genil.estimators.paired`), alpha, the Holm
+family (``"tasks"``: across the tasks of each comparison and metric;
+``"plan"``: across every test in the plan) and per metric an equivalence
+margin for the TOST. ``python -m genil compare --plan PATH`` runs exactly that
+and writes the report the plan names; every other comparison is exploratory.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.estimators.paired import compare_paired, paired_verdict
+from genil.estimators.significance import AGGREGATE, holm_correct
+from genil.infra.errors import DataError, GenilError
+from genil.infra.results import table_path
+from genil.infra.store import write_text
+from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
+from genil.views.reports import comparison_rows, describe_unit, models_text, provenance, unit_means
+
+PLAN_FILE = "analysis.toml"
+TESTS = ("paired-t",)
+FAMILIES = ("tasks", "plan")
+KEYS = {"name", "description", "preset", "method", "tasks", "demonstrators", "test", "alpha", "family",
+        "min_demonstrators", "report", "metrics", "margins", "comparisons"}
+
+
+def parse_demonstrators(text: str, where: str) -> tuple[int, ...]:
+    """``"0-4"`` / ``"5-24"`` / ``"0, 2, 5-9"`` as sorted demonstrator seeds."""
+    seeds: set[int] = set()
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        low, _, high = part.partition("-")
+        try:
+            first, last = int(low), int(high or low)
+        except ValueError:
+            raise GenilError(f"{where}: demonstrators {text!r} is not a list of seeds or ranges like \"5-24\"") from None
+        if first < 0 or last < first:
+            raise GenilError(f"{where}: demonstrator range {part!r} must run from a seed >= 0 upwards")
+        seeds.update(range(first, last + 1))
+    if not seeds:
+        raise GenilError(f"{where}: demonstrators is empty; give seeds like \"0-4\"")
+    return tuple(sorted(seeds))
+
+
+@dataclass(frozen=True)
+class AnalysisPlan:
+    """A validated plan file; ``comparisons`` is ``((other method, (metric, ...)), ...)``."""
+
+    path: Path
+    name: str
+    description: str
+    preset: str
+    method: str
+    tasks: tuple[str, ...]
+    demonstrators: tuple[int, ...]
+    demonstrators_text: str
+    test: str
+    alpha: float
+    family: str
+    min_demonstrators: int
+    report: str
+    margins: tuple[tuple[str, float], ...]
+    comparisons: tuple[tuple[str, tuple[str, ...]], ...]
+
+    def margin(self, metric: str) -> float | None:
+        return dict(self.margins).get(metric)
+
+
+def _require(ok: bool, path: Path, message: str) -> None:
+    if not ok:
+        raise GenilError(f"analysis plan {path}: {message}")
+
+
+def load_plan(path: Path) -> AnalysisPlan:
+    """Read and check a plan file; every problem is one error naming the file and the field."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise GenilError(f"analysis plan {path} does not exist; pass --plan PATH (see the README)") from None
+    except tomllib.TOMLDecodeError as error:
+        raise GenilError(f"analysis plan {path} is not valid TOML ({error})") from None
+    _require(not (set(raw) - KEYS), path, f"unknown key(s) {sorted(set(raw) - KEYS)}; known: {sorted(KEYS)}")
+    _require(not (missing := sorted(KEYS - {"description"} - set(raw))), path, f"missing key(s) {missing}")
+    _require(raw["test"] in TESTS, path, f"test must be one of {list(TESTS)}, got {raw['test']!r}")
+    _require(raw["family"] in FAMILIES, path, f"family must be one of {list(FAMILIES)}, got {raw['family']!r}")
+    _require(isinstance(raw["alpha"], float) and 0.0 < raw["alpha"] < 1.0, path,
+             f"alpha must be a number in (0, 1), got {raw['alpha']!r}")
+    _require(isinstance(raw["min_demonstrators"], int) and raw["min_demonstrators"] >= 2, path,
+             "min_demonstrators must be an integer >= 2")
+    metrics = list(raw["metrics"])
+    margins = dict(raw["margins"])
+    _require(set(margins) <= set(metrics), path, f"margins for metrics not in metrics: {sorted(set(margins) - set(metrics))}")
+    _require(all(isinstance(v, int | float) and v > 0 for v in margins.values()), path, "every margin must be > 0")
+    comparisons = []
+    for entry in raw["comparisons"]:
+        _require(set(entry) == {"against", "metrics"}, path, "each [[comparisons]] has exactly 'against' and 'metrics'")
+        _require(set(entry["metrics"]) <= set(metrics), path,
+                 f"comparison with {entry['against']!r} names metrics outside metrics: {entry['metrics']}")
+        comparisons.append((str(entry["against"]), tuple(entry["metrics"])))
+    _require(bool(comparisons), path, "no [[comparisons]]; name at least one")
+    _require(str(raw["report"]).endswith(".md") and "/" not in str(raw["report"]), path,
+             "report must be a file name ending in .md (written beside the results table)")
+    return AnalysisPlan(path, str(raw["name"]), str(raw.get("description", "")), str(raw["preset"]), str(raw["method"]),
+                        tuple(raw["tasks"]), parse_demonstrators(str(raw["demonstrators"]), f"analysis plan {path}"),
+                        str(raw["demonstrators"]), raw["test"], float(raw["alpha"]), raw["family"],
+                        int(raw["min_demonstrators"]), str(raw["report"]),
+                        tuple((k, float(v)) for k, v in margins.items()), tuple(comparisons))
+
+
+def default_plan_path(results_dir: Path, preset: str) -> Path:
+    return Path(results_dir) / preset / PLAN_FILE
+
+
+def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, list[str], list[pd.DataFrame]]:
+    """Every (comparison, metric, task) row of the plan, Holm per the plan's family; notes; the rows used."""
+    results, notes, used = [], [], []
+    for other, metrics in plan.comparisons:
+        for metric in metrics:
+            try:
+                chosen, _, extra = comparison_rows(results_dir, plan.preset, plan.method, other, metric,
+                                                   tasks=plan.tasks, demonstrators=plan.demonstrators)
+            except DataError as error:
+                raise DataError(f"plan {plan.path} ({other} / {metric}): {error} (the plan file says how)") from None
+            result = compare_paired(unit_means(chosen), a=plan.method, b=other, alpha=plan.alpha,
+                                    margin=plan.margin(metric), min_demonstrators=plan.min_demonstrators,
+                                    tasks=[t for t in plan.tasks if t in set(chosen["task"])])
+            result.insert(0, "metric", metric)
+            results.append(result[result["task"] != AGGREGATE])
+            notes += [f"{other} / {metric}: {n}" for n in extra]
+            used.append(chosen)
+    table = pd.concat(results, ignore_index=True)
+    if plan.family == "plan":
+        tested = table["n_demonstrators"] >= plan.min_demonstrators
+        for key in ("p", "tost_p"):
+            table[f"{key}_holm"] = holm_correct(table[key].where(tested, np.nan).to_numpy(np.float64))
+        table["verdict"] = [paired_verdict(r, alpha=plan.alpha, min_demonstrators=plan.min_demonstrators,
+                                           name_a=plan.method, name_b=r["method_b"]) for r in table.to_dict("records")]
+    return table, notes, used
+
+
+def write_plan_report(plan: AnalysisPlan, results_dir: Path) -> str:
+    """Run ``plan`` on the tables under ``results_dir``; write its report (and a CSV beside it); return the Markdown."""
+    table, notes, used = _plan_rows(plan, results_dir)
+    rows = pd.concat(used, ignore_index=True)
+    shown = table.rename(columns={"method_b": "against"})
+    against = ", ".join(f"`{b}` ({', '.join(ms)})" for b, ms in plan.comparisons)
+    margins = ", ".join(f"`{m}` ±{v:g}" for m, v in plan.margins) or "none"
+    family = ("across the tasks of each comparison and metric" if plan.family == "tasks"
+              else "across every test of the plan")
+    md_path = table_path(results_dir, plan.preset, plan.report.removesuffix(".md")).with_suffix(".md")
+    csv_path = md_path.with_suffix(".csv")
+    text = "\n".join([
+        f"# Pre-specified analysis `{plan.name}` (preset `{plan.preset}`)",
+        "",
+        f"Regenerated by `python -m genil compare --plan {plan.path} --results-dir {results_dir}`; numbers also in "
+        f"`{csv_path.name}`. This is the plan's analysis, nothing else: other comparisons are exploratory.",
+        *([f"\n{plan.description}"] if plan.description else []),
+        "",
+        f"- plan: `{plan.method}` against {against}; "
+        f"tasks {', '.join(plan.tasks)}; demonstrators {plan.demonstrators_text}; test {plan.test} over "
+        f"demonstrators (Wilcoxon signed-rank beside it); alpha {plan.alpha:g}; Holm {family}; equivalence "
+        f"margins (TOST) {margins}; a verdict needs ≥ {plan.min_demonstrators} demonstrators",
+        f"- made from: `{table_path(results_dir, plan.preset)}`; {provenance(rows)}; a run's value is the mean over "
+        f"its {models_text(*used)} evaluated policies",
+        f"- unit: {describe_unit('demonstrator')}; " + METHOD_NOTE.format(min_demonstrators=plan.min_demonstrators),
+        *[f"- {note}" for note in notes],
+        "",
+        primary_table(shown, plan.method, "other", first=["against", "metric"]),
+        MIXED_NOTE,
+        "",
+        mixed_table(shown, first=["against", "metric"]),
+    ])
+    write_text(md_path, text)
+    write_text(csv_path, table.to_csv(index=False))
+    return text

@@ -1,0 +1,354 @@
+"""Views of the tidy tables: selection, units and formatting shared by every view, and the comparison report.
+
+Nothing here is typed in by hand: every number comes from
+``results/<preset>/runs.parquet`` (see :mod:`genil.infra.results`), and every file
+is regenerated whole, atomically. Only the ``"default"`` variant (the
+preset's own config) is ranked; ablation variants are listed, not mixed in.
+
+Statistical units:
+
+* A *run* is one (demonstrator, seed) run: one reward-learning run on one
+  demonstrator's demos; its score is the mean over its PPO models, because
+  models trained on one learned reward are not independent. Seeds on one
+  demonstrator share its demos, so the *unit* of every view is the
+  demonstrator (``unit="demonstrator"``, the default): its runs are averaged
+  first. ``unit="run"`` treats every run as independent (the seed-level
+  analysis), and the views say so. Every report names its unit in its header.
+* **Calibration.** The ``oracle`` and ``random_reward`` rows
+  (:data:`genil.configuration.registry.CALIBRATION`) give each run a second normalisation
+  ``(R - R_random) / (R_oracle - R_random)`` (:func:`calibrated_scores`).
+* **Comparison** (:func:`write_comparison`): per task and aggregate, paired
+  over demonstrators (:func:`genil.estimators.paired.compare_paired`), or at seed level
+  (:func:`genil.estimators.significance.compare_by_task`, each row's bootstrap seeded
+  from ``(seed, task)``). The leaderboard is :mod:`genil.views.leaderboard`; the
+  pre-specified analysis is :mod:`genil.views.analysis_plan`.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.configuration.registry import CALIBRATION, REGISTRY
+from genil.core.tasks import TASKS
+from genil.estimators.paired import MIN_DEMONSTRATORS, compare_paired
+from genil.estimators.significance import AGGREGATE, compare_by_task
+from genil.infra.errors import DataError
+from genil.infra.provenance import mixed_hardware
+from genil.infra.results import describe_available, load_runs, table_path
+from genil.infra.store import write_text
+
+SCORE = "normalized_score"
+CORRELATIONS = ("spearman", "kendall", "partial_spearman_length")
+"""Extrapolation correlations on all unseen trajectories."""
+BEYOND_DEMO = ("spearman_above_good", "frac_above_good_ranked_above")
+"""Beyond-demo metrics (see :func:`genil.core.metrics.beyond_demo_metrics`)."""
+BOARD_METRICS = (*CORRELATIONS, *BEYOND_DEMO)
+"""Extrapolation metrics shown beside the policy scores (mean over runs)."""
+N_RESAMPLES = 2000
+CONFIDENCE = 0.95
+MISSING = "—"
+
+
+# ----------------------------------------------------------------------------
+# Shared by every view (reports here, paper_figures/*): order, select, describe.
+
+
+def _ordered(names: Iterable[str], order: Sequence[str]) -> list[str]:
+    """``names`` in ``order`` first, then the rest alphabetically."""
+    unique = set(names)
+    return [n for n in order if n in unique] + sorted(unique - set(order))
+
+
+def order_tasks(names: Iterable[str]) -> list[str]:
+    """Tasks in the registry's order (MuJoCo first, as in the paper's Table 1)."""
+    return _ordered(names, list(TASKS))
+
+
+def order_methods(names: Iterable[str]) -> list[str]:
+    """Methods in the registry's order: genil, trex, drex, bc, then any others."""
+    return _ordered(names, list(REGISTRY))
+
+
+def select(table: pd.DataFrame, *, what: str, tasks: Sequence[str] | None = None,
+           methods: Sequence[str] | None = None) -> pd.DataFrame:
+    """Rows of ``table`` for the requested tasks and methods (``None``: all present).
+
+    Raises :class:`DataError` listing what exists (``task: methods; ...``) when
+    nothing is left, a requested task or method has no rows, or (both given)
+    a requested (task, method) pair has none. ``what`` names the rows in the
+    message, e.g. ``"policy results ('return_mean') of preset 'smoke'"``.
+    """
+    rows = table
+    if tasks:
+        rows = rows[rows["task"].isin(tasks)]
+    if methods:
+        rows = rows[rows["method"].isin(methods)]
+    present = set(zip(rows["task"], rows["method"], strict=True))
+    if tasks and methods:
+        missing = [f"{t}/{m}" for t in tasks for m in methods if (t, m) not in present]
+    else:
+        missing = [t for t in tasks or () if t not in set(rows["task"])]
+        missing += [m for m in methods or () if m not in set(rows["method"])]
+    if missing or rows.empty:
+        lacking = f" for {', '.join(missing)}" if missing else ""
+        raise DataError(f"no {what}{lacking}; available: {describe_available(table)}")
+    return rows.reset_index(drop=True)
+
+
+def load_metric(results_dir: Path, preset: str, metric: str, *, tasks: Sequence[str] | None = None,
+                methods: Sequence[str] | None = None, variant: str | None = "default") -> pd.DataFrame:
+    """The tidy rows of one ``metric`` of a preset, filtered with :func:`select`."""
+    runs = load_runs(results_dir, preset, variant=variant)
+    rows = runs[runs["metric"] == metric]
+    if rows.empty:
+        metrics = sorted(runs["metric"].unique())
+        raise DataError(
+            f"no {metric!r} rows for preset {preset!r} in {table_path(results_dir, preset)} "
+            f"(metrics present: {metrics or 'none'}); policy metrics need `--stage policy` or `--stage all`"
+        )
+    return select(rows, what=f"{metric!r} results of preset {preset!r}", tasks=tasks, methods=methods)
+
+
+UNITS = ("run", "demonstrator")
+"""``run``: one (demonstrator, seed) run is a unit; ``demonstrator``: its runs are averaged first."""
+
+
+def unit_means(rows: pd.DataFrame, unit: str = "run") -> pd.DataFrame:
+    """One row per unit: mean ``value`` over trials (PPO models) per (task, method, demonstrator, seed);
+    with ``unit="demonstrator"`` then the mean over seeds per (task, method, demonstrator)."""
+    if unit not in UNITS:
+        raise DataError(f"unknown unit {unit!r}; choose one of: {', '.join(UNITS)}")
+    units = rows.groupby(["task", "method", "demonstrator", "seed"], as_index=False)["value"].mean()
+    if unit == "demonstrator":
+        units = units.groupby(["task", "method", "demonstrator"], as_index=False)["value"].mean()
+    return units
+
+
+def unit_columns(rows: pd.DataFrame) -> list[str]:
+    """The columns of ``rows`` that name one run: its demonstrator and seed."""
+    return [c for c in ("demonstrator", "seed") if c in rows.columns]
+
+
+def describe_unit(unit: str) -> str:
+    return ("one (demonstrator, seed) run" if unit == "run"
+            else "one demonstrator (the mean of its (demonstrator, seed) runs)")
+
+
+def calibrated_scores(runs: pd.DataFrame, unit: str = "run") -> pd.DataFrame:
+    """Per (task, method, unit): ``return`` (mean ``return_mean`` over its PPO models) and ``calibrated``.
+
+    ``calibrated = (R - R_random) / (R_oracle - R_random)``, where ``R_oracle`` /
+    ``R_random`` are the mean returns over the ``oracle`` / ``random_reward``
+    runs of the same task and demonstrator: 0 is what PPO makes of an
+    untrained reward net, 1 what it makes of the true reward. NaN where a
+    calibration row is missing or the two are equal. ``unit`` as in :func:`unit_means`.
+    """
+    rows = runs[(runs["stage"] == "policy") & (runs["metric"] == "return_mean")]
+    per_run = unit_means(rows).rename(columns={"value": "return"})
+    reference = ["task", "demonstrator"]
+    calibration = per_run[per_run["method"].isin(CALIBRATION)]
+    means = calibration.pivot_table(index=reference, columns="method", values="return", aggfunc="mean")
+    means = means.reindex(columns=list(CALIBRATION)).reset_index()
+    merged = per_run.merge(means, on=reference, how="left")
+    span = merged["oracle"] - merged["random_reward"]
+    per_run["calibrated"] = ((merged["return"] - merged["random_reward"]) / span.where(span != 0)).to_numpy()
+    if unit == "demonstrator":
+        per_run = per_run.groupby(["task", "method", "demonstrator"], as_index=False)[["return", "calibrated"]].mean()
+    return per_run
+
+
+def mean_extrapolation(runs: pd.DataFrame, metrics: Sequence[str] = BOARD_METRICS) -> pd.DataFrame:
+    """Extrapolation ``metrics``, mean over runs (NaN runs skipped); index (task, method), one column each.
+
+    A metric without rows (e.g. one added after the runs were made) is an all-NaN column.
+    """
+    rows = runs[(runs["stage"] == "extrapolation") & runs["metric"].isin(metrics)]
+    means = rows.pivot_table(index=["task", "method"], columns="metric", values="value", aggfunc="mean")
+    return means.reindex(columns=list(metrics))
+
+
+def join_sorted(values: Iterable[object]) -> str:
+    """The distinct ``values``, sorted, comma-separated (an em dash when there are none)."""
+    return ", ".join(str(v) for v in sorted(set(values))) or MISSING
+
+
+def provenance(rows: pd.DataFrame) -> str:
+    """One line: demonstrators, seeds, number of runs and code version(s) of ``rows``."""
+    n_runs = len(rows[["task", "method", "demonstrator", "seed"]].drop_duplicates())
+    return (f"demonstrators {join_sorted(rows['demonstrator'].astype(int))}; seeds {join_sorted(rows['seed'].astype(int))}; "
+            f"{n_runs} runs (task × method × demonstrator × seed); code {join_sorted(rows['code_version'])}")
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    """A number for a table; NaN (nothing to show) becomes an em dash."""
+    return MISSING if not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]], align: str | None = None) -> str:
+    """A GitHub Markdown table; ``align`` has one of ``l``/``r`` per column (default: first left, rest right)."""
+    align = align or "l" + "r" * (len(header) - 1)
+    rule = ["---" if a == "l" else "---:" for a in align]
+    lines = [header, rule, *rows]
+    return "\n".join("| " + " | ".join(cells) + " |" for cells in lines) + "\n"
+
+
+def ci_text(low: float, high: float, digits: int = 3, unit: str = "runs") -> str:
+    """``[low, high]`` for a table; an interval that could not be computed says why (fewer than 2 ``unit``)."""
+    return f"[{fmt(low, digits)}, {fmt(high, digits)}]" if np.isfinite(low) else f"{MISSING} (< 2 {unit})"
+
+
+def natural_key(text: str) -> list[str | int]:
+    """Sort key that orders ``step=3`` before ``step=27``."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text)]
+
+
+# ----------------------------------------------------------------------------
+# Two-method comparison.
+
+
+def comparison_paths(results_dir: Path, preset: str, a: str, b: str, metric: str = SCORE) -> tuple[Path, Path]:
+    """``compare_<a>_vs_<b>[_<metric>].md`` and ``.csv`` under ``results_dir/<preset>/``."""
+    suffix = "" if metric == SCORE else f"_{metric}"
+    stem = table_path(results_dir, preset, f"compare_{a}_vs_{b}{suffix}")
+    return stem.with_suffix(".md"), stem.with_suffix(".csv")
+
+
+def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str, *,
+                    tasks: Sequence[str] | None = None,
+                    demonstrators: Sequence[int] | None = None) -> tuple[pd.DataFrame, list[str], list[str]]:
+    """The rows of ``metric`` for ``a`` and ``b`` on their common tasks (registry order), and the notes on what was left out.
+
+    Values that are undefined (NaN, e.g. ``spearman_above_good`` with fewer
+    than 3 trajectories above the good demo) and tasks where only one of the
+    two methods has runs are left out and named in the notes; ``tasks`` and
+    ``demonstrators`` (None: all) restrict the rows. No task in common, or a
+    method or demonstrator without any rows, is a :class:`DataError` listing what exists.
+    """
+    rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks)
+    if demonstrators is not None:
+        kept = rows[rows["demonstrator"].isin(demonstrators)]
+        if kept.empty:
+            raise DataError(f"no {metric!r} rows of {a!r} or {b!r} in preset {preset!r} come from demonstrators "
+                            f"{join_sorted(demonstrators)}; the table has demonstrators "
+                            f"{join_sorted(rows['demonstrator'].astype(int))}: run those demonstrators first")
+        rows = kept
+    # An undefined value (e.g. a correlation over < 3 trajectories) is no score: leave it out, say so.
+    undefined = rows[~np.isfinite(rows["value"].to_numpy(np.float64))]
+    rows = rows.drop(undefined.index)
+    left_out = sorted({f"{t}/{m} seed {s}" for t, m, s in zip(undefined["task"], undefined["method"],
+                                                             undefined["seed"].astype(int), strict=True)}, key=natural_key)
+    notes = [f"left out as undefined (NaN): {', '.join(left_out)}"] if left_out else []
+    per_method = {m: set(rows.loc[rows["method"] == m, "task"]) for m in (a, b)}
+    common = order_tasks(per_method[a] & per_method[b])
+    if not common:
+        raise DataError(f"{a!r} and {b!r} have no task in common for {metric!r} in preset {preset!r}; "
+                        f"available: {describe_available(rows)}" + "".join(f"; {n}" for n in notes))
+    skipped = order_tasks((per_method[a] | per_method[b]) - set(common))
+    notes += [f"skipped (only one method has runs): {', '.join(skipped)}"] if skipped else []
+    chosen = rows[rows["task"].isin(common)]
+    notes += mixed_hardware(chosen)
+    order = {t: i for i, t in enumerate(common)}
+    return chosen.iloc[np.argsort([order[t] for t in chosen["task"]], kind="stable")], common, notes
+
+
+def models_text(*frames: pd.DataFrame) -> str:
+    """How many evaluated policies (rows) a run's value averages in each of ``frames`` (one metric each): ``"1"`` or ``"1–5"``."""
+    sizes = sorted({n for rows in frames for n in rows.groupby(["task", "method", "demonstrator", "seed"]).size()})
+    return str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}–{sizes[-1]}"
+
+
+def _seed_level(chosen: pd.DataFrame, common: list[str], a: str, b: str, seed: int) -> tuple[pd.DataFrame, list[str]]:
+    """The seed-level analysis (every run an independent sample): result rows and the report's lines."""
+    result = compare_by_task(unit_means(chosen), a=a, b=b, seed=seed, n_resamples=N_RESAMPLES, confidence=CONFIDENCE)
+    result = result.set_index("task").loc[[*common, AGGREGATE]].reset_index()  # registry order, aggregate last
+
+    def line(r) -> list[str]:  # r: one itertuples() row of the comparison
+        return [f"`{r.task}`", str(int(r.n_a)), str(int(r.n_b)), fmt(r.mean_a, 3), fmt(r.mean_b, 3),
+                fmt(r.mean_diff, 3), ci_text(r.diff_ci_low, r.diff_ci_high), fmt(r.welch_p, 3), fmt(r.mannwhitney_p, 3), fmt(r.p_holm, 3),
+                fmt(r.cohens_d), fmt(r.cliffs_delta), fmt(r.prob_improvement), r.verdict]
+
+    header = ["task", f"units {a}", f"units {b}", f"mean {a}", f"mean {b}", "diff", "95% CI of diff", "Welch p",
+              "Mann–Whitney p", "Holm p", "Cohen's d", "Cliff's δ", f"P({a} > {b})", "verdict"]
+    lines = [
+        f"- unit: {describe_unit('run')}, **treating seeds as independent** (seeds on one demonstrator share its "
+        "demos, so where the demonstrator carries variance these intervals are too narrow and the error rates are "
+        "not what they say); diff = mean(a) − mean(b), 95% percentile bootstrap CI "
+        f"({N_RESAMPLES} resamples, seed {seed}); Welch's t and Mann–Whitney U two-sided; "
+        "Holm correction across the task rows; P(a > b) = probability of improvement.",
+        f"- **{AGGREGATE}** row: each task's units standardised by that task's pooled mean and SD, then pooled; "
+        "its means and diff are in SD units and its CI is stratified by task.",
+        "",
+        markdown_table(header, [line(r) for r in result.itertuples()], "l" + "r" * 12 + "l"),
+    ]
+    return result, lines
+
+
+def _by_demonstrator(chosen: pd.DataFrame, common: list[str], a: str, b: str) -> tuple[pd.DataFrame, list[str]]:
+    """The paired analysis over demonstrators: result rows and the report's lines."""
+    from genil.views.paired_report import (  # it builds on this module
+        METHOD_NOTE,
+        MIXED_NOTE,
+        mixed_table,
+        primary_table,
+    )
+
+    result = compare_paired(unit_means(chosen), a=a, b=b, tasks=common)
+    lines = [
+        f"- unit: {describe_unit('demonstrator')}; " + METHOD_NOTE.format(min_demonstrators=MIN_DEMONSTRATORS),
+        f"- **{AGGREGATE}** row: every (task, demonstrator) difference divided by the SD of that task's units "
+        "(both methods), pooled over tasks; paired t over them.",
+        "",
+        primary_table(result, a, b),
+        MIXED_NOTE,
+        "",
+        mixed_table(result),
+    ]
+    return result, lines
+
+
+def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: str = SCORE, seed: int = 0,
+                     unit: str = "demonstrator") -> str:
+    """Compare methods ``a`` and ``b`` on ``metric`` per task and across tasks; returns the Markdown.
+
+    ``unit="demonstrator"`` (default): the paired analysis over demonstrators
+    (:func:`genil.estimators.paired.compare_paired`); ``unit="run"``: the seed-level
+    analysis (:func:`genil.estimators.significance.compare_by_task`), labelled as
+    treating seeds as independent; ``seed`` seeds its bootstraps. Writes the
+    Markdown report and the numbers as a CSV (one row per task plus the
+    ``aggregate`` row, plus preset and metric). Either is exploratory: the
+    pre-specified analysis is :mod:`genil.views.analysis_plan`. What is left out is
+    named (see :func:`comparison_rows`).
+    """
+    if unit not in UNITS:
+        raise DataError(f"unknown unit {unit!r}; choose one of: {', '.join(UNITS)}")
+    chosen, common, notes = comparison_rows(results_dir, preset, a, b, metric)
+    if unit == "run":
+        result, lines = _seed_level(chosen, common, a, b, seed)
+        result["bootstrap_seed"] = seed
+    else:
+        result, lines = _by_demonstrator(chosen, common, a, b)
+    result.insert(0, "preset", preset)
+    result.insert(1, "metric", metric)
+    md_path, csv_path = comparison_paths(results_dir, preset, a, b, metric)
+    flags = f" --bootstrap-seed {seed} --unit run" if unit == "run" else ""
+    text = "\n".join([
+        f"# `{a}` vs `{b}` on `{metric}` (preset `{preset}`)",
+        "",
+        f"Regenerated by `python -m genil compare --a {a} --b {b} --metric {metric} --preset {preset} "
+        f"--results-dir {results_dir}{flags}`; numbers also in `{csv_path.name}`. **Exploratory**: the "
+        "pre-specified analysis is `python -m genil compare --plan` (see the README).",
+        "",
+        f"- made from: `{table_path(results_dir, preset)}`; {provenance(chosen)}; "
+        f"a run's value is the mean over its {models_text(chosen)} evaluated policies",
+        *lines,
+        *[f"- {note}" for note in notes],
+        "",
+    ])
+    write_text(md_path, text)
+    write_text(csv_path, result.to_csv(index=False))
+    return text
