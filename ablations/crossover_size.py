@@ -26,7 +26,7 @@ from genil.cli import guarded
 from genil.configuration.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
 from genil.configuration.variants import variant_label
 from genil.infra.errors import DataError
-from genil.infra.results import describe_available
+from genil.infra.results import UNIT, describe_available
 from genil.views.reports import load_metric
 
 if TYPE_CHECKING:
@@ -70,7 +70,7 @@ def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = No
                         f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
     if steps:
         rows = rows[rows["step"].isin(steps)]
-    grouped = rows.groupby(["task", "step", "demonstrator", "seed"])["value"]
+    grouped = rows.groupby(["task", "step", *UNIT])["value"]
     return grouped.agg(mean_return="mean", model_std="std", n_models="size").reset_index()
 
 

@@ -42,7 +42,7 @@ from genil.configuration.arguments import (
     default_cache,
 )
 from genil.configuration.variants import variant_label
-from genil.infra.results import load_runs
+from genil.infra.results import UNIT, load_runs
 from genil.infra.store import write_text
 from genil.pipeline.grid import GridOptions, expand, run_grid
 from genil.views.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
@@ -77,7 +77,7 @@ def summary(results_dir: Path, preset: str) -> str:
                 for metric in METRICS:
                     values = unit_means(mine[mine["metric"] == metric])["value"]
                     cells += [f"{fmt(values.mean(), 3)} ± {fmt(values.std(ddof=1), 3)}"]
-                units = len(mine[["demonstrator", "seed"]].drop_duplicates())
+                units = len(mine[list(UNIT)].drop_duplicates())
                 lines.append([task, f"`{method}`", setting, str(units), *cells])
     header = ["task", "method", "setting", "units", "true return (mean ± sd)", "normalised score (mean ± sd)"]
     text = "\n".join([

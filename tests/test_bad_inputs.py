@@ -26,7 +26,7 @@ from test_reliability import TASK, workspace
 
 from ablations import sweep
 from genil.cli import main
-from genil.configuration.config import preset, with_overrides
+from genil.configuration.config import preset, resolve_config
 from genil.configuration.variants import register_variant
 from genil.core.data import DemoSet, StateOnlyDemos, Trajectory
 from genil.core.tasks import get_task
@@ -142,7 +142,7 @@ def _run_stored_under_another_config(store: Path) -> None:
 
 
 def _variant_registered(store: Path) -> None:
-    config = with_overrides(preset("smoke", TASK), ["genetic.n_offspring=24"])
+    config = resolve_config("smoke", TASK, ["genetic.n_offspring=24"])
     register_variant(store / "results", "mine", config)
 
 

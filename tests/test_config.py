@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from genil.configuration.config import ExperimentConfig, preset, with_overrides
+from genil.configuration.config import ExperimentConfig, preset, resolve_config
 from genil.configuration.registry import PRESETS
 from genil.core.tasks import TASKS
 from genil.infra.errors import ConfigError, GenilError
@@ -41,8 +41,8 @@ def test_configs_are_frozen():
 
 
 def test_overrides_are_typed():
-    config = with_overrides(
-        preset("smoke", "halfcheetah"),
+    config = resolve_config(
+        "smoke", "halfcheetah",
         ["genetic.crossover_step=5", "genetic.p_mutation=0.1", "snippets.progress_constraint=true",
          "drex.noise_levels=1.0,0.5", "demos.ppo.n_epochs=3", "policy.max_episode_steps=none"],
     )
@@ -74,7 +74,7 @@ def test_overrides_are_typed():
 )
 def test_bad_overrides_name_the_field(override, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        with_overrides(preset("smoke", "halfcheetah"), [override])
+        resolve_config("smoke", "halfcheetah", [override])
 
 
 def test_unknown_preset_and_task():
@@ -98,6 +98,6 @@ def test_stored_config_must_be_complete_and_known():
 def test_a_config_survives_pickling_for_worker_processes():
     import pickle
 
-    config = with_overrides(preset("small", "hopper"), ["drex.rollouts_per_level=4", "genetic.crossover_step=3"])
+    config = resolve_config("small", "hopper", ["drex.rollouts_per_level=4", "genetic.crossover_step=3"])
     again = pickle.loads(pickle.dumps(config))
     assert again == config and again.drex.rollouts_per_level == 4 and again.genetic.crossover_step == 3

@@ -10,8 +10,8 @@ from genil.core.genetic import (
     GeneticSelectionError,
     Offspring,
     breed,
+    crossover_and_mutate,
     initial_ranked_set,
-    make_offspring,
 )
 from genil.core.ranking import RankedSet
 from genil.infra.errors import ConfigError
@@ -47,7 +47,7 @@ def test_block_lengths_are_uniform_on_one_to_crossover_step():
     rng = np.random.default_rng(0)
     # The last block of each offspring is cut to fit the trajectory, so leave it out.
     lengths = np.concatenate(
-        [make_offspring(x, y, (0, 1), len(demos.pool), config, rng).block_lengths[:-1] for _ in range(20)]
+        [crossover_and_mutate(x, y, len(demos.pool), config, rng)["block_lengths"][:-1] for _ in range(20)]
     )
     counts = np.bincount(lengths, minlength=10)[1:]
     assert lengths.min() == 1 and lengths.max() == 9 and (counts > 0).all()
@@ -61,7 +61,8 @@ def test_block_lengths_sum_to_offspring_length_and_stay_in_range(crossover_step)
     config = GeneticConfig(crossover_step=crossover_step)
     demos = _demos(length=300)
     x, y = demos.trajectories
-    child = make_offspring(x, y, (0, 1), len(demos.pool), config, np.random.default_rng(1))
+    child = Offspring(origin="offspring", parents=(0, 1),
+                      **crossover_and_mutate(x, y, len(demos.pool), config, np.random.default_rng(1)))
     assert child.block_lengths.sum() == len(child) == 300
     assert child.block_lengths.min() >= 1 and child.block_lengths.max() <= crossover_step
     if crossover_step > 1:

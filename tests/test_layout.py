@@ -4,6 +4,8 @@ functions small enough to read."""
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -109,3 +111,15 @@ def test_the_length_check_sees_long_functions(tmp_path):
     module = tmp_path / "m.py"
     module.write_text("def short():\n    pass\n\n\ndef long():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
     assert _long_functions(module) == {"long": MAX_FUNCTION_LINES + 1}
+
+
+def test_method_modules_never_import_the_config_back():
+    """The config loads every registered method module by name (their sections and preset values); a method module
+    that imported the config at run time would close a cycle the static layer check cannot see."""
+    probe = ("import importlib, sys\n"
+             "from genil.configuration.registry import REGISTRY\n"
+             "for target in REGISTRY.values():\n"
+             "    importlib.import_module(target.split(':')[0])\n"
+             "print(sorted(m for m in sys.modules if m.startswith(('genil.configuration.config', 'genil.configuration.presets'))))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == "[]"

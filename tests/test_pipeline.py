@@ -9,6 +9,7 @@ import torch
 from stable_baselines3 import PPO
 
 from genil.configuration.config import preset
+from genil.configuration.registry import CALIBRATION, REGISTRY, get_method
 from genil.core.data import Demonstrations, StateOnlyDemos
 from genil.core.metrics import BEYOND_DEMO_KEYS
 from genil.core.reward import RewardModel, make_reward_net
@@ -16,7 +17,6 @@ from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
 from genil.infra.results import load_points, load_runs, read_table, table_path
 from genil.infra.seeding import child_seed, derive_seed, make_rng
-from genil.methods.base import CALIBRATION, REGISTRY, get_method
 from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
 from genil.pipeline.demos import demos_dir, load_or_create_demos
 from genil.pipeline.grid import GridOptions, expand, run_grid

@@ -22,7 +22,7 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FixedTrial, TrialState
 
 from ablations import sweep
-from genil.configuration.config import preset, with_overrides
+from genil.configuration.config import resolve_config
 from genil.core.genetic import GeneticSelectionError
 from genil.infra.errors import ConfigError, DataError
 from genil.infra.progress import make_log
@@ -106,7 +106,7 @@ def test_default_space_samples_valid_configs():
     params = sweep.sample_genil_params(
         FixedTrial({"n_offspring": 48, "n_ranks": 10, "crossover_step": 50, "p_mutation": 0.3}), space)
     overrides = sweep.params_to_overrides(params)
-    config = with_overrides(preset("smoke", "halfcheetah"), overrides)
+    config = resolve_config("smoke", "halfcheetah", overrides)
     assert (config.genetic.n_offspring, config.genetic.n_ranks, config.genetic.crossover_step) == (48, 10, 50)
     assert config.genetic.p_mutation == 0.3
 
@@ -117,7 +117,7 @@ def test_space_option_narrows_widens_and_enables_optional_params():
     assert "snippet_length" in space and "p_crossover" not in space
     overrides = sweep.params_to_overrides({"snippet_length": 90, "p_crossover": 0.75})
     assert overrides == ["genetic.p_crossover=0.75", "snippets.max_length=90", "snippets.min_length=30"]
-    config = with_overrides(preset("smoke", "halfcheetah"), overrides)
+    config = resolve_config("smoke", "halfcheetah", overrides)
     assert (config.snippets.min_length, config.snippets.max_length) == (30, 90)
 
 

@@ -1,7 +1,8 @@
-"""Frozen, validated configuration and the three scale presets.
+"""The run config: frozen, validated sections (the core's and the registered methods' own) and typed overrides.
 
 An :class:`ExperimentConfig` is everything one run needs besides the task,
-method and seed. It is built from a preset (``smoke``, ``small``, ``paper``)
+method and seed. It is built from a preset (``smoke``, ``small``, ``paper``; values in
+:mod:`genil.configuration.presets`)
 for a task's domain, optionally changed with ``section.field=value``
 overrides (typed by the dataclass annotations; nothing is ``eval``-ed), and
 saved as JSON beside every result.
@@ -289,11 +290,6 @@ def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[
     """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
     data = _apply_overrides(preset_values(preset_name, task_name), overrides)
     return _experiment_from_dict(data, defaults=True)
-
-
-def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
-    """``config`` with ``section.field=value`` strings applied (see :func:`_apply_overrides`)."""
-    return ExperimentConfig.from_dict(_apply_overrides(to_dict(config), overrides))
 
 
 def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:

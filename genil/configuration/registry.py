@@ -1,10 +1,14 @@
 """The method registry: names to ``module:Class`` strings, resolved on first use.
 
-Kept apart from :mod:`genil.methods.base` so that views (reports, figures) can
-order method names without importing torch. A new method is one file plus one
-line here: its class declares its config sections (``config_sections``) and
-their preset values (``preset_values``), which :mod:`genil.configuration.config` collects
-from here; the CLI's default ``--methods`` are :func:`method_names`.
+Names only (no torch): views (reports, figures) order method names from here.
+A new method is one file plus one line here: its class declares its config
+sections (``config_sections``) and their preset values (``preset_values``),
+which :func:`genil.configuration.config.method_sections` and
+:func:`genil.configuration.presets.preset_values` collect by loading the
+registered classes by name. Method modules import the config for type
+annotations only, so that loading never imports the config back
+(tests/test_layout.py checks it). The CLI's default ``--methods`` are
+:func:`method_names`.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from typing import Any
 from genil.infra.errors import GenilError, unknown_name
 
 PRESETS: tuple[str, ...] = ("smoke", "small", "paper")
-"""The preset sizes, smallest first (their values: :mod:`genil.configuration.config`)."""
+"""The preset sizes, smallest first (their values: :mod:`genil.configuration.presets`)."""
 
 REGISTRY: dict[str, str] = {
     "genil": "genil.methods.genil:GenIL",

@@ -112,25 +112,15 @@ def initial_ranked_set(bad_obs: np.ndarray, good_obs: np.ndarray, config: Geneti
     return RankedSet.from_observations([bad_obs, good_obs], ranks=[0.0, float(config.n_ranks)])
 
 
-def make_offspring(
-    x: RankedTrajectory,
-    y: RankedTrajectory,
-    parents: tuple[int, int],
-    pool_size: int,
-    config: GeneticConfig,
-    rng: np.random.Generator,
-) -> Offspring:
-    """Crossover of parents ``x`` and ``y`` followed by mutation (steps 2-3 above, crossover assumed to happen).
-
-    ``pool_size``: number of pool rows N that mutation draws from.
-    """
-    return Offspring(origin="offspring", parents=parents, **_crossover_and_mutate(x, y, pool_size, config, rng))
-
-
-def _crossover_and_mutate(
+def crossover_and_mutate(
     x: RankedTrajectory, y: RankedTrajectory, pool_size: int, config: GeneticConfig, rng: np.random.Generator
 ) -> dict[str, np.ndarray | float]:
-    """The arrays of an :class:`Offspring`, unvalidated, so that rejected children cost no validation."""
+    """Crossover of parents ``x`` and ``y`` followed by mutation (steps 2-3 above, crossover assumed to happen).
+
+    ``pool_size``: number of pool rows N that mutation draws from. Returns the arrays of an :class:`Offspring`
+    (``indices``, ``ranks``, ``block_lengths``, ``mutated``, each of the shorter parent's length but
+    ``block_lengths``, one per block) and ``weight``, unvalidated, so that rejected children cost no validation.
+    """
     length = min(len(x), len(y))
     weight = float(rng.random())
     # At most `length` blocks are needed since each is >= 1 step; cut the walk at `length`.
@@ -182,7 +172,7 @@ def breed(demos: RankedSet, config: GeneticConfig, rng: np.random.Generator) -> 
         if rng.random() >= config.p_crossover:
             rejected["no_crossover"] += 1
             continue
-        child = _crossover_and_mutate(population[first], population[second], len(demos.pool), config, rng)
+        child = crossover_and_mutate(population[first], population[second], len(demos.pool), config, rng)
         mean = child["ranks"].mean()
         inside = (intervals[:, 0] <= mean) & (mean <= intervals[:, 1])
         open_slots = np.flatnonzero(inside & (accepted < quotas))

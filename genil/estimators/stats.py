@@ -3,8 +3,9 @@
 Pure functions in the style of ``rliable`` (which is not used: it fails to
 import beside pandas 3). Conventions shared by every function here:
 
-* A *sample* is a 1-D array of shape ``(n,)``: one score per independent run
-  (seed x trial) of one method on one task. NaN or infinite scores raise
+* A *sample* is a 1-D array of shape ``(n,)``: one score per independent unit
+  of one method on one task (a demonstrator's mean over its seeds, or one
+  (demonstrator, seed) run at ``--unit run``; trials are averaged first). NaN or infinite scores raise
   :class:`~genil.infra.errors.DataError`: a failed run must be dropped (or re-run)
   explicitly, never averaged in silently.
 * A quantity that is undefined for the data at hand (too few runs, zero

@@ -1,4 +1,4 @@
-"""The Method interface, the method registry, and GenIL itself.
+"""The Method interface, what a fit returns, and the reward learner every reward method shares.
 
 Every method has the same ``fit(demos, task, config, rng, log) -> Learned``.
 Methods that learn from observation only (``observation_only = True``: GenIL,
@@ -17,9 +17,9 @@ The :data:`CALIBRATION` methods (``oracle``: PPO on the true reward;
 the others' policy scores, run through the same policy stage and config;
 views show them apart, never ranked with the methods.
 
-The registry (:mod:`genil.configuration.registry`, re-exported here) maps names to
+The registry (:mod:`genil.configuration.registry`) maps names to
 ``module:Class`` strings resolved on first use, so ``genil`` never imports
-``baselines``. A new method is one file with a class like :class:`GenIL` plus
+``baselines``. A new method is one file with a class like :class:`genil.methods.genil.GenIL` plus
 one line in :data:`~genil.configuration.registry.REGISTRY`: the class owns its config
 (``config_sections``: section name -> frozen dataclass, which becomes part of
 every :class:`~genil.configuration.config.ExperimentConfig` and takes ``--set
@@ -32,13 +32,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
-from genil.configuration.config import ExperimentConfig
-from genil.configuration.registry import CALIBRATION, REGISTRY, get_method  # noqa: F401  (re-exported: the public names)
 from genil.core.cloning import ClonedPolicy
 from genil.core.data import Demonstrations, StateOnlyDemos
 from genil.core.ranking import RankedSet, sample_snippet_pairs
@@ -47,6 +45,9 @@ from genil.core.tasks import Task
 from genil.infra.devices import selected_device
 from genil.infra.errors import DataError
 from genil.infra.progress import Log
+
+if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
+    from genil.configuration.config import ExperimentConfig
 
 
 @dataclass

@@ -30,15 +30,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from genil.configuration.config import ExperimentConfig
+from genil.configuration.registry import get_method
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
 from genil.infra.progress import Log, make_log
 from genil.infra.store import check_writable
-from genil.methods.base import get_method
 from genil.pipeline.demos import load_or_create_demos
-from genil.pipeline.imports import load_imported_demos
-from genil.pipeline.run_spec import RunSpec
+from genil.pipeline.run_spec import RunContext, RunSpec
 from genil.pipeline.runner import RunResult, check_stage, execute, preflight
 
 MAX_SEED = 2**63 - 1  # seeds are stored in int64 table columns
@@ -152,8 +151,8 @@ def _stoppable(pool: ProcessPoolExecutor) -> Iterator[None]:
             signal.signal(signal.SIGTERM, previous)
 
 
-def _execute(spec: RunSpec, options: GridOptions) -> RunResult:
-    return execute(spec, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
+def _execute(run: RunContext, options: GridOptions) -> RunResult:
+    return execute(run, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
                    command=options.command, quiet=options.quiet)
 
 
@@ -175,16 +174,14 @@ def make_demo_sets(requests: Sequence[tuple[ExperimentConfig, int]], cache_dir: 
                              [check] * n))
 
 
-def prepare_demos(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> None:
-    """Train every demonstrator the grid's cells need, each once."""
+def prepare_demos(runs: Sequence[RunContext], options: GridOptions, jobs: int = 1) -> None:
+    """Train every demonstrator the grid's cells (resolved: :func:`preflight`) need, each once."""
     requests: dict[tuple, tuple[ExperimentConfig, int]] = {}
-    for spec in specs:
-        config = spec.config()
-        demonstrator = spec.resolved(config).demonstrator
-        if spec.demos is not None:  # nothing to train; a missing imported set fails here, before any cell
-            load_imported_demos(options.cache_dir, spec.task, spec.demos)
+    for run in runs:
+        if run.spec.demos is not None:  # nothing to train: the imported set was loaded when the run was resolved
             continue
-        requests.setdefault((spec.task, repr(config.demos), demonstrator), (config, demonstrator))
+        config, demonstrator = run.config, run.spec.demonstrator
+        requests.setdefault((run.spec.task, repr(config.demos), demonstrator), (config, demonstrator))
     make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs, torch_threads=options.torch_threads,
                    quiet=options.quiet)
 
@@ -193,25 +190,25 @@ def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> l
     """Run every cell; raise one GenilError listing the failed cells, after the rest finished."""
     check_writable(options.results_dir, "results directory")
     check_writable(options.cache_dir, "cache directory")
-    for spec in specs:  # one clear error before any cell runs, not one per cell after hours
-        preflight(spec, options.results_dir, options.cache_dir)
+    # Each cell resolved once, here: one clear error before any cell runs, not one per cell after hours.
+    runs = [preflight(spec, options.results_dir, options.cache_dir) for spec in specs]
     if jobs > 1:
-        prepare_demos(specs, options, jobs)
-    if len(specs) == 1:  # a single run raises its own error, not a one-line failure list
-        return [_execute(specs[0], options)]
+        prepare_demos(runs, options, jobs)
+    if len(runs) == 1:  # a single run raises its own error, not a one-line failure list
+        return [_execute(runs[0], options)]
     results: list[RunResult] = []
     failures: list[str] = []
     if jobs <= 1:
-        for spec in specs:
+        for spec, run in zip(specs, runs, strict=True):
             try:
-                results.append(_execute(spec, options))
+                results.append(_execute(run, options))
             except GenilError as error:
                 failures.append(f"{spec.label()}: {error}")
     else:
         context = multiprocessing.get_context("forkserver")
         with (ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
                                   initargs=(options.torch_threads,)) as pool, _stoppable(pool)):
-            futures = {pool.submit(_in_worker, _execute, spec, options): spec for spec in specs}
+            futures = {pool.submit(_in_worker, _execute, run, options): spec for spec, run in zip(specs, runs, strict=True)}
             for future in as_completed(futures):
                 try:
                     results.append(future.result())
@@ -277,7 +274,7 @@ def _open_grid_study(storage: str, study_name: str, identity: dict):
     return study
 
 
-def _run_claimed_cell(study, cells: dict[str, RunSpec], options: GridOptions, heartbeat: float, log: Log,
+def _run_claimed_cell(study, cells: dict[str, RunContext], options: GridOptions, heartbeat: float, log: Log,
                       study_name: str) -> int:
     """Claim the next waiting cell of ``study`` and run it; returns 1 when it ran here (0: none to claim, or superseded).
 
@@ -333,10 +330,8 @@ def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage
     from genil.infra.studies import STALE_AFTER_BEATS, StaleWatch, check_heartbeat, storage_connection
 
     check_heartbeat(heartbeat)
-    cells = {spec.label(): spec for spec in specs}
     check_writable(options.results_dir, "results directory")
-    for spec in specs:
-        preflight(spec, options.results_dir, options.cache_dir)
+    cells = {spec.label(): preflight(spec, options.results_dir, options.cache_dir) for spec in specs}
     log = make_log(quiet=options.quiet)
     poll = min(heartbeat, 2.0) if poll is None else poll
     done = 0
@@ -360,7 +355,7 @@ def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage
                 time.sleep(poll)  # the last cells run in other workers; wait in case one of them dies
                 continue
             if not prepared:
-                prepare_demos(specs, options)
+                prepare_demos(list(cells.values()), options)
                 prepared = True
             done += _run_claimed_cell(study, cells, options, heartbeat, log, study_name)
     if errors:

@@ -11,14 +11,17 @@ probes, D-REX, evaluation) steps a single-env VecEnv through
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from genil.configuration.config import PPOConfig
 from genil.core.data import Trajectory
 from genil.core.tasks import Task
 from genil.infra.devices import selected_device
 from genil.infra.progress import Log, Progress
+
+if TYPE_CHECKING:  # methods (D-REX) record episodes here, and the config imports method modules by name
+    from genil.configuration.config import PPOConfig
 
 Act = Callable[[np.ndarray], np.ndarray]
 """A policy for a VecEnv: obs (n_envs, *obs_shape) -> actions (n_envs, *action_shape)."""

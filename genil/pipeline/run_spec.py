@@ -21,11 +21,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from genil.configuration.config import ExperimentConfig, resolve_config, to_dict
+from genil.configuration.registry import get_method
 from genil.core.data import DemoSet
 from genil.core.tasks import Task, get_task
 from genil.infra.errors import GenilError
 from genil.infra.store import content_hash
-from genil.methods.base import Method, get_method
+from genil.methods.base import Method
 from genil.pipeline.demos import demos_key
 from genil.pipeline.imports import load_imported_demos
 

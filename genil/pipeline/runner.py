@@ -57,10 +57,12 @@ class RunResult:
     cached_stages: list[str] = field(default_factory=list)
 
 
-def preflight(spec: RunSpec, results_dir: Path, cache_dir: Path) -> None:
-    """Refuse, before any compute, a run whose rows could not be stored (see :func:`check_storable`)."""
+def preflight(spec: RunSpec, results_dir: Path, cache_dir: Path) -> RunContext:
+    """The run resolved, after refusing, before any compute, one whose rows could not be stored
+    (see :func:`check_storable`); hand it to :func:`execute` so that it is resolved once."""
     run = resolve_run(spec, cache_dir)
     check_storable(run, results_dir)
+    return run
 
 
 def check_storable(run: RunContext, results_dir: Path) -> None:
@@ -86,7 +88,7 @@ def check_horizon(demo_set: DemoSet, horizon: int | None) -> None:
 
 
 def execute(
-    spec: RunSpec,
+    spec: RunSpec | RunContext,
     stage: str,
     *,
     results_dir: Path,
@@ -94,9 +96,12 @@ def execute(
     command: str = "",
     quiet: bool = False,
 ) -> RunResult:
-    """Run (or resume, or skip) one run's stages and upsert its rows into the tidy tables."""
+    """Run (or resume, or skip) one run's stages and upsert its rows into the tidy tables.
+
+    ``spec``: a :class:`RunSpec`, resolved here, or a :class:`RunContext` already resolved (:func:`preflight`),
+    handed to every stage as it is."""
     check_stage(stage)
-    run = resolve_run(spec, cache_dir)
+    run = spec if isinstance(spec, RunContext) else resolve_run(spec, cache_dir)
     spec, config, imported, key, directory = run.spec, run.config, run.imported, run.key, run.directory
     check_storable(run, results_dir)
     directory.mkdir(parents=True, exist_ok=True)

@@ -39,7 +39,7 @@ from genil.estimators.paired import MIN_DEMONSTRATORS, compare_paired
 from genil.estimators.significance import AGGREGATE, compare_by_task
 from genil.infra.errors import DataError
 from genil.infra.provenance import mixed_hardware
-from genil.infra.results import describe_available, load_runs, table_path
+from genil.infra.results import UNIT, describe_available, load_runs, table_path
 from genil.infra.store import write_text
 
 SCORE = "normalized_score"
@@ -123,7 +123,7 @@ def unit_means(rows: pd.DataFrame, unit: str = "run") -> pd.DataFrame:
     with ``unit="demonstrator"`` then the mean over seeds per (task, method, demonstrator)."""
     if unit not in UNITS:
         raise DataError(f"unknown unit {unit!r}; choose one of: {', '.join(UNITS)}")
-    units = rows.groupby(["task", "method", "demonstrator", "seed"], as_index=False)["value"].mean()
+    units = rows.groupby(["task", "method", *UNIT], as_index=False)["value"].mean()
     if unit == "demonstrator":
         units = units.groupby(["task", "method", "demonstrator"], as_index=False)["value"].mean()
     return units
@@ -131,7 +131,7 @@ def unit_means(rows: pd.DataFrame, unit: str = "run") -> pd.DataFrame:
 
 def unit_columns(rows: pd.DataFrame) -> list[str]:
     """The columns of ``rows`` that name one run: its demonstrator and seed."""
-    return [c for c in ("demonstrator", "seed") if c in rows.columns]
+    return [c for c in UNIT if c in rows.columns]
 
 
 def describe_unit(unit: str) -> str:
@@ -179,7 +179,7 @@ def join_sorted(values: Iterable[object]) -> str:
 
 def provenance(rows: pd.DataFrame) -> str:
     """One line: demonstrators, seeds, number of runs and code version(s) of ``rows``."""
-    n_runs = len(rows[["task", "method", "demonstrator", "seed"]].drop_duplicates())
+    n_runs = len(rows[["task", "method", *UNIT]].drop_duplicates())
     return (f"demonstrators {join_sorted(rows['demonstrator'].astype(int))}; seeds {join_sorted(rows['seed'].astype(int))}; "
             f"{n_runs} runs (task × method × demonstrator × seed); code {join_sorted(rows['code_version'])}")
 
@@ -258,7 +258,7 @@ def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str,
 
 def models_text(*frames: pd.DataFrame) -> str:
     """How many evaluated policies (rows) a run's value averages in each of ``frames`` (one metric each): ``"1"`` or ``"1–5"``."""
-    sizes = sorted({n for rows in frames for n in rows.groupby(["task", "method", "demonstrator", "seed"]).size()})
+    sizes = sorted({n for rows in frames for n in rows.groupby(["task", "method", *UNIT]).size()})
     return str(sizes[0]) if len(sizes) == 1 else f"{sizes[0]}–{sizes[-1]}"
 
 
