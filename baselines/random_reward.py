@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from genil.core.data import StateOnlyDemos
-from genil.core.reward import RewardModel, make_reward_net
+from genil.core.reward.model import RewardModel
+from genil.core.reward.nets import make_reward_net
 from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.infra.seeding import child_seed

@@ -36,7 +36,8 @@ import json, resource, sys
 import numpy as np, torch
 from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
 from genil.core.ranking import SnippetConfig, sample_snippet_pairs
-from genil.core.reward import RewardConfig, train_reward
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.training import train_reward
 from genil.core.tasks import get_task
 
 torch.set_num_threads(1)

@@ -28,7 +28,7 @@ average is recorded too). (b) is also run in the other precision (bf16
 autocast when the default is float32), which is ~3.5x faster per step on CPUs
 with AMX. Both use the caller's torch thread count, and
 flush-to-zero is on for both (so the naive loop is not slowed by subnormal floats, which the fast
-trainer avoids by itself; see ``genil.core.reward.GRAD_FLOOR``).
+trainer avoids by itself; see ``genil.core.reward.engine.GRAD_FLOOR``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,9 @@ import torch.nn.functional as F
 from scipy.stats import spearmanr
 
 from genil.core.ranking import RankedSet, RankedTrajectory, SnippetConfig, sample_snippet_pairs
-from genil.core.reward import RewardConfig, make_reward_net, train_reward
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.nets import make_reward_net
+from genil.core.reward.training import train_reward
 
 DIM = 17
 LENGTH = 1000

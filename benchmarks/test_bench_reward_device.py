@@ -22,7 +22,8 @@ import pytest
 import torch
 from test_bench_reward import SEED, World  # the reward benchmark's data
 
-from genil.core.reward import RewardConfig, train_reward
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.training import train_reward
 
 SPEARMAN_GAP = 0.05
 """Largest held-out Spearman gap between the devices still read as the same training."""

@@ -37,7 +37,8 @@ import pytest
 import torch
 
 from genil.configuration.config import preset
-from genil.core.reward import RewardConfig, RewardModel
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
 from genil.pipeline.rl import LearnedRewardVecEnv, train_policy
 

@@ -12,7 +12,8 @@ from genil.configuration.config import preset
 from genil.configuration.registry import CALIBRATION, REGISTRY, get_method
 from genil.core.data import Demonstrations, StateOnlyDemos
 from genil.core.metrics import BEYOND_DEMO_KEYS
-from genil.core.reward import RewardModel, make_reward_net
+from genil.core.reward.model import RewardModel
+from genil.core.reward.nets import make_reward_net
 from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
 from genil.infra.results import load_points, load_runs, read_table, table_path

@@ -7,7 +7,7 @@ import json
 import torch
 
 from ablations import policy_settings
-from genil.core.reward import RewardModel
+from genil.core.reward.model import RewardModel
 from genil.infra.results import load_runs
 from genil.views.reports import unit_means
 

@@ -37,7 +37,7 @@ import torch
 from stable_baselines3 import PPO
 
 from genil.core.data import DemoSet
-from genil.core.reward import RewardModel
+from genil.core.reward.model import RewardModel
 from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
 from genil.pipeline.run_spec import RunSpec, resolve_run
 from genil.pipeline.runner import execute

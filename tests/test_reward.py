@@ -14,19 +14,17 @@ import torch
 import torch.nn.functional as F
 
 from genil.core.ranking import RankedSet, RankedTrajectory, SnippetConfig, SnippetPairs, sample_snippet_pairs
-from genil.core.reward import (
-    CnnReward,
-    MlpReward,
-    RewardConfig,
-    RewardModel,
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.engine import (
     accumulate_pair_gradients,
-    make_reward_net,
     pair_accuracy,
     snippet_returns,
-    train_reward,
     trex_loss,
     unique_with_inverse,
 )
+from genil.core.reward.model import RewardModel
+from genil.core.reward.nets import CnnReward, MlpReward, make_reward_net
+from genil.core.reward.training import train_reward
 from genil.infra.errors import ConfigError, DataError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -248,7 +246,7 @@ def test_bfloat16_step_is_close_to_float32(clusters, kind):
 
 def test_auto_precision_is_resolved_and_reported(clusters):
     ranked, pairs, _ = clusters
-    from genil.core.reward import cpu_has_amx
+    from genil.core.reward.config import cpu_has_amx
 
     assert RewardConfig().precision == "float32"  # the default: the same numbers on every CPU
     auto = small_mlp_config(epochs=1, precision="auto")
@@ -539,7 +537,8 @@ MEMORY_SCRIPT = textwrap.dedent(
     import numpy as np, torch
     torch.set_num_threads(2)
     from genil.core.ranking import RankedSet, SnippetConfig, sample_snippet_pairs
-    from genil.core.reward import RewardConfig, train_reward
+    from genil.core.reward.config import RewardConfig
+    from genil.core.reward.training import train_reward
 
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, size=(1000, 84, 84, 4), dtype=np.uint8) for _ in range(14)]

@@ -7,7 +7,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import genil.pipeline.rl as rl
 from genil.configuration.config import preset
-from genil.core.reward import RewardConfig, RewardModel
+from genil.core.reward.config import RewardConfig
+from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
 from genil.infra.errors import ConfigError
 from genil.pipeline.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate

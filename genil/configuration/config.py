@@ -25,7 +25,7 @@ from genil.configuration.dataclass_io import field_values, parse_value, to_plain
 from genil.configuration.presets import preset_values
 from genil.configuration.registry import REGISTRY, method_class
 from genil.core.ranking import SnippetConfig
-from genil.core.reward import RewardConfig
+from genil.core.reward.config import RewardConfig
 from genil.core.tasks import get_task
 from genil.infra.checks import bounded, check_fields
 from genil.infra.errors import ConfigError, require

@@ -14,13 +14,11 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from genil.configuration.config import ExperimentConfig, preset, to_dict
 from genil.infra.errors import ConfigError, DataError
 from genil.infra.store import locked, write_json
-
-if TYPE_CHECKING:
-    from genil.configuration.config import ExperimentConfig
 
 VARIANTS_FILE = "variants.json"
 
@@ -43,8 +41,6 @@ def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
 
 def changes(config: ExperimentConfig) -> dict[str, Any]:
     """``section.field -> value`` of every field that differs from the preset's own config (JSON values)."""
-    from genil.configuration.config import preset, to_dict  # here: views import variant_label and must not import torch
-
     mine, base = _flat(to_dict(config)), _flat(to_dict(preset(config.preset, config.task)))
     return {name: value for name, value in sorted(mine.items()) if base.get(name) != value}
 

@@ -1,7 +1,7 @@
 """Where torch computes: one setting, ``--device auto|cpu|cuda`` (or ``$GENIL_DEVICE``), for every stage.
 
-The selected device runs reward learning (:func:`genil.core.reward.train_reward`), the learned-reward pass
-of the policy stage (:meth:`genil.core.reward.RewardModel.member_rewards` on a model moved there), every
+The selected device runs reward learning (:func:`genil.core.reward.training.train_reward`), the learned-reward pass
+of the policy stage (:meth:`genil.core.reward.model.RewardModel.member_rewards` on a model moved there), every
 PPO (:func:`genil.pipeline.rollouts.make_ppo`: demonstrators and the policy stage), the loading of saved PPO
 models (demonstrator rollouts, :meth:`genil.pipeline.rl.TrainedPolicy.load`) and BC training
 (:func:`genil.core.cloning.train_bc`). Models come back to the CPU when training ends, so saved files,

@@ -12,55 +12,6 @@ Modules, one job each:
 * :mod:`genil.core.reward.engine`: the T-REX loss and the distinct-state gradient engine.
 * :mod:`genil.core.reward.training`: :func:`train_reward`, the per-member training loop.
 
-Every public name is importable from ``genil.core.reward``.
+Import each name from its module (the package itself imports nothing, so the config layer can read
+:class:`~genil.core.reward.config.RewardConfig` without importing torch).
 """
-
-from genil.core.reward.config import (
-    DEFAULT_MAX_STATES,
-    KINDS,
-    PRECISIONS,
-    RewardConfig,
-    RewardKind,
-    cpu_has_amx,
-)
-from genil.core.reward.engine import (
-    GRAD_FLOOR,
-    StepStats,
-    accumulate_pair_gradients,
-    pair_accuracy,
-    snippet_returns,
-    trex_loss,
-    unique_with_inverse,
-)
-from genil.core.reward.model import FILE_FORMAT, FILE_VERSION, RewardModel
-from genil.core.reward.nets import CNN_FC_HIDDEN, CNN_FILTERS, OUTPUT_INIT_SCALE, CnnReward, MlpReward, make_reward_net
-from genil.core.reward.training import EpochRecord, TrainingProgress, TrainingReport, train_reward
-
-__all__ = [
-    "CNN_FC_HIDDEN",
-    "CNN_FILTERS",
-    "DEFAULT_MAX_STATES",
-    "FILE_FORMAT",
-    "FILE_VERSION",
-    "GRAD_FLOOR",
-    "KINDS",
-    "OUTPUT_INIT_SCALE",
-    "PRECISIONS",
-    "CnnReward",
-    "EpochRecord",
-    "MlpReward",
-    "RewardConfig",
-    "RewardKind",
-    "RewardModel",
-    "StepStats",
-    "TrainingProgress",
-    "TrainingReport",
-    "accumulate_pair_gradients",
-    "cpu_has_amx",
-    "make_reward_net",
-    "pair_accuracy",
-    "snippet_returns",
-    "train_reward",
-    "trex_loss",
-    "unique_with_inverse",
-]

@@ -11,8 +11,6 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Literal
 
-import torch
-
 from genil.infra.checks import bounded, check_fields
 from genil.infra.errors import require
 
@@ -85,7 +83,11 @@ class RewardConfig:
         """``precision`` with ``"auto"`` resolved for this CPU, or for the GPU when ``device`` is ``cuda``."""
         if self.precision != "auto":
             return self.precision
-        fast = torch.cuda.is_bf16_supported() if device == "cuda" else cpu_has_amx()
+        if device == "cuda":
+            import torch  # here: the config layer reads this module and must not import torch
+
+            return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
+        fast = cpu_has_amx()
         return "bfloat16" if fast else "float32"
 
     def max_states(self, kind: str) -> int:
@@ -107,6 +109,8 @@ class RewardConfig:
 
 def cpu_has_amx() -> bool:
     """Whether this CPU has AMX tiles (native bf16 matmul), per torch."""
+    import torch  # here: the config layer reads this module and must not import torch
+
     probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
     try:
         return bool(probe()) if probe is not None else False
