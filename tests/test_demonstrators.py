@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from genil.cli import main
-from genil.configuration.config import preset, with_overrides
+from genil.configuration.config import preset, resolve_config
 from genil.core.data import DemoSet, Trajectory
 from genil.core.tasks import get_task
 from genil.infra.errors import ConfigError, DataError, GenilError
@@ -39,7 +39,7 @@ def test_two_demonstrators_give_different_demos(halfcheetah_demos, halfcheetah_d
 
 def test_demonstrator_key_ignores_the_count_but_not_the_seed():
     task, config = get_task("halfcheetah"), preset("small", "halfcheetah")
-    fewer = with_overrides(config, ["demos.n_demonstrators=2", "demos.min_room_above_good=0"])
+    fewer = resolve_config("small", "halfcheetah", ["demos.n_demonstrators=2", "demos.min_room_above_good=0"])
     assert demos_dir("c", task, config.demos, 3) == demos_dir("c", task, fewer.demos, 3)
     assert demos_dir("c", task, config.demos, 3) != demos_dir("c", task, config.demos, 4)
 
@@ -51,7 +51,7 @@ def test_small_mujoco_demonstrator_is_ppo_defaults_with_vecnormalize():
     assert 0.05 <= demos.bad_checkpoint / demos.updates <= 0.10 and 0.20 <= demos.good_checkpoint / demos.updates <= 0.45
     assert max(demos.unseen_checkpoints) == demos.updates, "the unseen set reaches the end of training"
     with pytest.raises(ConfigError, match="demos.normalize"):
-        with_overrides(preset("small", "breakout"), ["demos.normalize=true"])
+        resolve_config("small", "breakout", ["demos.normalize=true"])
 
 
 def test_seeds_map_to_demonstrators_or_are_crossed_with_them():
@@ -76,7 +76,7 @@ def test_bad_demonstrator_choices_are_refused_before_any_compute(tmp_path, capsy
 
 
 def test_a_killed_demonstrator_resumes_with_the_uninterrupted_result(tmp_path):
-    config = with_overrides(preset("smoke", "halfcheetah"), TINY)
+    config = resolve_config("smoke", "halfcheetah", TINY)
     quiet = lambda _: None  # noqa: E731
     uninterrupted, _ = load_or_create_demos(config, tmp_path / "a", quiet, 1, check=False)
     directory = demos_dir(tmp_path / "b", get_task("halfcheetah"), config.demos, 1)
@@ -113,7 +113,7 @@ def test_misordered_demos_are_refused_and_little_room_warned():
     check_order(_demo_set(10.0, 100.0, (0.0, 120.0, 140.0)), config, messages.append, 2)
     assert room_above_good(_demo_set(10.0, 100.0, (0.0, 120.0, 140.0))) == pytest.approx(1.4)
     assert len(messages) == 1 and "best unseen / good demo true return = 1.40, below demos.min_room_above_good = 1.5" in messages[0]
-    warn = with_overrides(preset("small", "halfcheetah"), ["demos.misordered=warn"]).demos
+    warn = resolve_config("small", "halfcheetah", ["demos.misordered=warn"]).demos
     check_order(_demo_set(50.0, 40.0, (10.0, 60.0, 90.0)), warn, messages.append, 2)
     assert "warning: halfcheetah demonstrator 2: the bad demo" in messages[-1]
 

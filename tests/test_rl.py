@@ -292,10 +292,10 @@ def test_a_reloaded_model_and_its_statistics_evaluate_like_the_trained_one(tmp_p
 
 
 def test_observation_normalisation_is_refused_on_atari():
-    from genil.configuration.config import with_overrides
+    from genil.configuration.config import resolve_config
 
     with pytest.raises(ConfigError, match="policy.normalize_observations is for MuJoCo"):
-        with_overrides(preset("smoke", "breakout"), ["policy.normalize_observations=true"])
+        resolve_config("smoke", "breakout", ["policy.normalize_observations=true"])
 
 
 def test_training_curve_logs_every_finished_episode_with_the_monitor_return():
