@@ -4,8 +4,10 @@ Runs GenIL once per (task, step K, seed) with the override
 ``genetic.crossover_step=K`` through the run grid (cached by content and
 resumable: a finished cell is skipped, a killed one resumes), so its tidy
 rows land in ``results/<preset>/runs.parquet`` under variant
-``genetic.crossover_step=K``; then prints the per-step summary of those rows
-(:func:`per_seed`). Figure 4 is drawn from the same rows by ``python -m
+``genetic.crossover_step=K`` and its step in ``parameters.parquet`` (a typed
+column); then prints the per-step summary of those rows (:func:`per_seed`).
+``--set`` adds other overrides to every step (their fields become columns of
+the summary, so different settings are never averaged together). Figure 4 is drawn from the same rows by ``python -m
 paper_figures figure4``. With no options: HalfCheetah, steps 1 3 9 27, seeds
 0 1 2, preset ``smoke``, a few minutes on 2 cores (the demonstrator is trained
 once and cached).
@@ -23,10 +25,10 @@ from typing import TYPE_CHECKING
 import pandas as pd
 
 from genil.cli import guarded
-from genil.configuration.arguments import Parser, add_run_options, add_stage, add_tasks, default_cache
+from genil.configuration.arguments import Parser, add_overrides, add_run_options, add_stage, add_tasks, default_cache
 from genil.configuration.variants import variant_label
 from genil.infra.errors import DataError
-from genil.infra.results import UNIT, describe_available
+from genil.infra.results import PARAMETERS_FILE, UNIT, describe_available, read_parameters, table_path, with_parameters
 from genil.views.reports import load_metric
 
 if TYPE_CHECKING:
@@ -38,31 +40,37 @@ METHOD = "genil"
 METRIC = "return_mean"
 
 
-def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str) -> list[RunSpec]:
-    """GenIL cells of the grid: per step the override ``genetic.crossover_step=K``, which is also its rows' variant
-    label (:func:`per_seed` reads K back from it)."""
+def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str,
+          overrides: Sequence[str] = ()) -> list[RunSpec]:
+    """GenIL cells of the grid: per step the override ``genetic.crossover_step=K`` plus ``overrides`` (given to
+    every step; together they are the rows' variant label; :func:`per_seed` reads K from the runs' parameter
+    column)."""
     from genil.pipeline.grid import (
         expand,  # here, not at the top: Figure 4 imports this module and must not import torch
     )
 
     cells: list[RunSpec] = []
     for step in steps:
-        overrides = [f"{FIELD}={step}"]
-        cells += expand(tasks, [METHOD], seeds, preset, overrides, variant_label(overrides))
+        changes = [f"{FIELD}={step}", *overrides]
+        cells += expand(tasks, [METHOD], seeds, preset, changes, variant_label(changes))
     return cells
 
 
 def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
              steps: Sequence[int] | None = None) -> pd.DataFrame:
-    """One row per (task, step, demonstrator, seed) unit: ``mean_return`` and ``model_std`` (ddof=1) over PPO
-    models, ``n_models``."""
+    """One row per (task, step, other parameters, demonstrator, seed) unit: ``mean_return`` and ``model_std``
+    (ddof=1) over PPO models, ``n_models``.
+
+    The step is the runs' ``genetic.crossover_step`` parameter column (:data:`genil.infra.results.PARAMETERS_FILE`);
+    any other field the same runs set (e.g. a ``--set`` given to every step) is a column of its own, so runs of
+    different settings are never averaged together."""
     rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=[METHOD], variant=None)
-    prefix = f"{FIELD}="
-    rows = rows[rows["variant"].str.startswith(prefix)].copy()
+    rows = with_parameters(rows, read_parameters(table_path(results_dir, preset, PARAMETERS_FILE)))
+    rows = rows[rows[FIELD].notna()].copy() if FIELD in rows.columns else rows.iloc[:0]
     if rows.empty:
-        raise DataError(f"no {prefix}K variants of {METHOD!r} in preset {preset!r}; "
+        raise DataError(f"no {METHOD!r} runs with {FIELD} set in preset {preset!r}; "
                         f"run `python -m ablations.crossover_size --preset {preset}` first")
-    rows["step"] = rows["variant"].str.removeprefix(prefix).astype(int)
+    rows["step"] = rows[FIELD].astype(int)
     missing = sorted(set(steps or ()) - set(rows["step"]))
     if missing:
         present = "; ".join(f"{t}: {sorted(map(int, g['step'].unique()))}" for t, g in rows.groupby("task"))
@@ -70,7 +78,8 @@ def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = No
                         f"steps present: {present} (tasks and methods with rows: {describe_available(rows)})")
     if steps:
         rows = rows[rows["step"].isin(steps)]
-    grouped = rows.groupby(["task", "step", *UNIT])["value"]
+    others = [c for c in rows.columns if "." in c and c != FIELD and rows[c].notna().any()]
+    grouped = rows.groupby(["task", "step", *others, *UNIT], dropna=False)["value"]
     return grouped.agg(mean_return="mean", model_std="std", n_models="size").reset_index()
 
 
@@ -81,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     add_stage(parser, "all")  # Figure 4 needs the policy stage
     parser.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
+    add_overrides(parser, "another config override for every step, e.g. --set policy.n_models=3 (repeatable)")
     add_run_options(parser)
     return parser
 
@@ -93,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))
-        cells = specs(args.tasks, args.steps, args.seeds, args.preset)
+        cells = specs(args.tasks, args.steps, args.seeds, args.preset, args.overrides)
         options = GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir or default_cache(),
                               torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet)
         run_grid(cells, options, jobs=args.jobs)
@@ -101,7 +111,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"ran {len(cells)} cells; Figure 4 needs the policy stage (--stage policy or all)")
             return 0
         summary = per_seed(args.results_dir, args.preset, tasks=args.tasks, steps=args.steps)
-        table = summary.groupby(["task", "step"]).agg(
+        others = [c for c in summary.columns if "." in c]  # fields set beside the step (see per_seed)
+        table = summary.groupby(["task", "step", *others], dropna=False).agg(
             seeds=("seed", "size"), mean_return=("mean_return", "mean"), sd_across_seeds=("mean_return", "std"),
             mean_model_std=("model_std", "mean"),
         )

@@ -18,6 +18,7 @@ from genil.configuration.arguments import (
     add_cache_dir,
     add_device,
     add_methods,
+    add_overrides,
     add_preset,
     add_quiet,
     add_results_dir,
@@ -34,8 +35,7 @@ __all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"
 def _common(parser: argparse.ArgumentParser) -> None:
     add_run_options(parser)
     add_device(parser)
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                        help="override one config field, e.g. --set genetic.crossover_step=5 (repeatable)")
+    add_overrides(parser)
 
 
 def _view(parser: argparse.ArgumentParser) -> None:
@@ -270,8 +270,7 @@ def _add_demos(sub) -> None:
     add_tasks(exports, "--task", required=True)
     exports.add_argument("--demo-seed", type=int, default=0, help="the demonstrator seed (default: 0)")
     add_preset(exports)
-    exports.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                         help="the demos.* overrides the set was made with (repeatable)")
+    add_overrides(exports, "the demos.* overrides the set was made with (repeatable)")
     exports.add_argument("--to", type=Path, required=True, metavar="DIR", help="a new (or empty) folder")
     add_cache_dir(exports)
     exports.set_defaults(func=cmd_demos_export)

@@ -20,6 +20,7 @@ import seaborn as sns
 from matplotlib.ticker import FixedLocator, NullLocator
 
 from ablations.crossover_size import METHOD, per_seed
+from genil.infra.errors import DataError
 from genil.views.reports import order_tasks
 from paper_figures import style
 
@@ -58,6 +59,13 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
          steps: Sequence[int] | None = None) -> list[Path]:
     """Write ``figure4_<task>_<preset>.png`` and ``.pdf`` per task into ``out_dir``; returns the paths."""
     data = per_seed(results_dir, preset, tasks=tasks, steps=steps)
+    others = [c for c in data.columns if "." in c]  # fields some runs set beside the step (per_seed's columns)
+    if others:
+        alone = data[others].isna().all(axis=1)
+        if not alone.any():
+            raise DataError(f"every crossover-step run of preset {preset!r} also sets {', '.join(others)}; Figure 4 "
+                            "draws the runs that set the step alone (python -m ablations.crossover_size without --set)")
+        data = data[alone]
     style.apply()
     paths: list[Path] = []
     for task in order_tasks(data["task"]):

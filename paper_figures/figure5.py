@@ -32,8 +32,8 @@ from matplotlib.ticker import FuncFormatter
 
 from genil.estimators.nested import t_interval
 from genil.infra.errors import DataError
-from genil.infra.results import POINT_COLUMNS, POINTS_FILE, read_table, table_path
-from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE, IDENTITY
+from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_IDENTITY, read_table, table_path
+from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
 from genil.views.reports import order_methods, order_tasks, select, unit_columns
 from paper_figures import style
 
@@ -68,7 +68,7 @@ def per_update(curves: pd.DataFrame, points: pd.DataFrame | None) -> pd.DataFram
     A unit none of whose episodes ended in an update carries its last value forward, so every update of a
     method's line averages the same units."""
     curves = curves.copy()
-    run = list(IDENTITY) + [c for c in unit_columns(curves) if c not in IDENTITY]
+    run = list(RUN_IDENTITY) + [c for c in unit_columns(curves) if c not in RUN_IDENTITY]
     curves["learned_norm"] = float("nan")
     if points is not None and not points.empty:
         demos = points[points["role"].isin(["bad", "good"])].pivot_table(

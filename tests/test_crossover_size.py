@@ -6,6 +6,16 @@ import matplotlib.image as mpimg
 import pandas as pd
 
 from ablations import crossover_size
+from genil.infra.results import (
+    PARAMETERS_FILE,
+    RUN_COLUMNS,
+    RUN_KEY,
+    read_parameters,
+    table_path,
+    upsert,
+    upsert_parameters,
+    with_parameters,
+)
 
 
 def test_default_is_the_smoke_grid() -> None:
@@ -63,3 +73,39 @@ def test_bad_step_is_a_clear_error(smoke_results, capsys) -> None:
     assert crossover_size.main(argv) == 2
     message = capsys.readouterr().err
     assert message.startswith("error: ") and "genetic.crossover_step" in message
+
+
+def test_runs_record_their_step_as_a_typed_parameter(smoke_results) -> None:
+    params = read_parameters(smoke_results.results_dir / "smoke" / PARAMETERS_FILE)
+    assert str(params["genetic.crossover_step"].dtype) == "Int64"
+    steps = params.set_index("variant")["genetic.crossover_step"].groupby(level=0).unique()
+    assert {variant: list(values) for variant, values in steps.items()} == {
+        "genetic.crossover_step=3": [3], "genetic.crossover_step=9": [9]}
+    runs = pd.read_parquet(smoke_results.results_dir / "smoke" / "runs.parquet")
+    joined = with_parameters(runs, params)
+    assert joined["genetic.crossover_step"].notna().eq(joined["variant"] != "default").all()
+
+
+def _unit_rows(variant: str, step: int, seed: int, returns: list[float], **other) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Policy rows of one smoke GenIL run (one per PPO model) and its parameters row."""
+    identity = {"preset": "smoke", "task": "halfcheetah", "method": "genil", "variant": variant, "demonstrator": 0,
+                "seed": seed, "config_hash": f"{variant}-{seed}"}
+    rows = pd.DataFrame([{**identity, "trial": trial, "stage": "policy", "metric": "return_mean", "value": value,
+                          "code_version": "test"} for trial, value in enumerate(returns)])
+    return rows, pd.DataFrame([{**identity, "genetic.crossover_step": step, **other}])
+
+
+def test_a_two_override_variant_is_its_own_line_in_the_crossover_view(tmp_path) -> None:
+    """The step and the other field come from the parameter columns: the labels are free names, never parsed."""
+    units = [_unit_rows("k3", 3, 0, [1.0, 3.0]), _unit_rows("k3", 3, 1, [5.0, 7.0]),
+             _unit_rows("k3-mutating", 3, 0, [10.0, 20.0], **{"genetic.p_mutation": 0.1}),
+             _unit_rows("k9", 9, 0, [2.0, 2.0])]
+    upsert(table_path(tmp_path, "smoke"), pd.concat([rows for rows, _ in units]), RUN_KEY, RUN_COLUMNS)
+    upsert_parameters(table_path(tmp_path, "smoke", PARAMETERS_FILE), pd.concat([p for _, p in units]))
+    summary = crossover_size.per_seed(tmp_path, "smoke")
+    assert list(summary.columns) == ["task", "step", "genetic.p_mutation", "demonstrator", "seed", "mean_return",
+                                     "model_std", "n_models"]
+    got = {(row.step, None if pd.isna(row[2]) else row[2], row.seed): row.mean_return
+           for row in summary.itertuples(index=False)}
+    assert got == {(3, None, 0): 2.0, (3, None, 1): 6.0, (3, 0.1, 0): 15.0, (9, None, 0): 2.0}
+    assert crossover_size.per_seed(tmp_path, "smoke", steps=[9])["step"].tolist() == [9]

@@ -26,6 +26,7 @@ from genil.configuration.config import resolve_config
 from genil.core.genetic import GeneticSelectionError
 from genil.infra.errors import ConfigError, DataError
 from genil.infra.progress import make_log
+from genil.infra.results import PARAMETERS_FILE, read_parameters, with_parameters
 from genil.infra.studies import HEARTBEAT_ATTR
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -273,6 +274,12 @@ def test_sweep_command_writes_trial_table_heldout_and_summary(sweep_cache, tmp_p
     assert heldout["best_mean"] is not None and math.isfinite(heldout["best_mean"])
     best_rows = runs[(runs["variant"] == study.best_trial.user_attrs["variant"]) & (runs["metric"] == "spearman")]
     assert set(best_rows["seed"]) == {0, 1, 1000, 1001}
+    # Each trial's runs set several fields at once; they carry them as typed parameter columns, never as a label.
+    parameters = read_parameters(results / "sweeps" / "smoke" / PARAMETERS_FILE)
+    best = with_parameters(best_rows, parameters)
+    assert len(study.best_trial.params) >= 2 and str(parameters["genetic.n_offspring"].dtype) == "Int64"
+    for name, value in study.best_trial.params.items():
+        assert best[f"genetic.{name}"].unique().tolist() == [value], name
 
     # Running it again adds no trial (the study is complete) and the summary view reads it back.
     assert sweep.main(args) == 0

@@ -19,7 +19,7 @@ from ablations.sweep.space import DEFAULT_PARAMS, Param, known_params, parse_spa
 from ablations.sweep.study import context_from_study, open_sweep_study
 from ablations.sweep.workers import run_worker, stale_retry
 from genil.cli import guarded
-from genil.configuration.arguments import TASK_NAMES, Parser, add_run_options, add_tasks, default_cache
+from genil.configuration.arguments import TASK_NAMES, Parser, add_overrides, add_run_options, add_tasks, default_cache
 from genil.infra.errors import ConfigError, GenilError
 from genil.infra.progress import Log, make_log
 from genil.infra.studies import (
@@ -54,8 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"parameters to search (default: {' '.join(DEFAULT_PARAMS)})")
     parser.add_argument("--space", action="extend", nargs="+", default=[], metavar="NAME=LOW:HIGH",
                         help="change a parameter's range, e.g. n_offspring=4:24 (also adds it to the search)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                        help="config override applied to every trial, e.g. --set snippets.n_pairs=1000 (repeatable)")
+    add_overrides(parser, "config override applied to every trial, e.g. --set snippets.n_pairs=1000 (repeatable)")
     parser.add_argument("--storage", default=None,
                         help="sqlite:///path.db, postgresql://user:pass@host/db, mysql://..., or journal:path "
                              "(default: sqlite:///<results-dir>/<preset>/sweeps.db)")

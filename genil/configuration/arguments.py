@@ -89,6 +89,12 @@ def add_device(parser: argparse.ArgumentParser) -> None:
                              f"where torch sees a GPU (default: ${DEVICE_VARIABLE}, else auto)")
 
 
+def add_overrides(parser: argparse.ArgumentParser,
+                  help: str = "override one config field, e.g. --set genetic.crossover_step=5 (repeatable)") -> None:
+    """``--set SECTION.FIELD=VALUE`` (repeatable) into ``args.overrides``."""
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE", help=help)
+
+
 def add_run_options(parser: argparse.ArgumentParser, preset: str = "smoke") -> None:
     """What every command that runs something takes: preset, results and cache dirs, torch threads, quiet."""
     add_preset(parser, preset)

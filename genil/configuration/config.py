@@ -292,6 +292,29 @@ def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[
     return _experiment_from_dict(data, defaults=True)
 
 
+def _split_override(item: str) -> tuple[str, str]:
+    """``"section.field=value"`` -> ``("section.field", "value")``, stripped."""
+    key, sep, raw = item.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
+    return key, raw
+
+
+def parameters(config: ExperimentConfig, overrides: typing.Iterable[str]) -> dict[str, Any]:
+    """``section.field -> value`` of every field ``overrides`` set, read from ``config`` (the one they resolved
+    into), so typed as the config holds it (int, float, bool, str or None; a tuple as its comma-joined text):
+    the parameter columns of a run (:data:`genil.infra.results.PARAMETERS_FILE`)."""
+    values: dict[str, Any] = {}
+    for item in overrides:
+        key, _ = _split_override(item)
+        value: Any = config
+        for name in key.split("."):
+            value = getattr(value, name)
+        values[key] = ",".join(str(v) for v in value) if isinstance(value, tuple) else value
+    return dict(sorted(values.items()))
+
+
 def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:
     """Apply ``section.field=value`` (or ``section.sub.field=value``) strings to a config dict (a new one).
 
@@ -303,10 +326,7 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
     sections = section_types()
     given: dict[str, str] = {}
     for item in overrides:
-        key, sep, raw = item.partition("=")
-        key, raw = key.strip(), raw.strip()
-        if not sep or not key:
-            raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
+        key, raw = _split_override(item)
         if key in given:  # which one wins would depend on the order, and the variant label hides it
             raise ConfigError(f"override {key} is given twice ({given[key]!r} and {raw!r}); give it once")
         given[key] = raw

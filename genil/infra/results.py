@@ -11,6 +11,9 @@ columns read as ``unrecorded`` there. ``variant`` is ``"default"`` for the
 preset's own config and names the overrides otherwise (ablations).
 ``results/<preset>/extrapolation_points.parquet`` has one row per scored
 trajectory (true and predicted return), the data of Figure 3.
+``results/<preset>/parameters.parquet`` holds the overridden fields of each
+run with overrides as typed columns (:data:`PARAMETERS_FILE`), so views select
+and group by parameter value, never by reading a label.
 
 Writers upsert under a lock and replace the file atomically, so concurrent
 runs never lose each other's rows and a killed writer leaves the previous
@@ -40,6 +43,11 @@ POINT_COLUMNS = (
 )
 POINT_KEY = ("preset", "task", "method", "variant", "demonstrator", "seed", "config_hash", "role", "checkpoint",
              "episode")
+RUN_IDENTITY = tuple(c for c in RUN_KEY if c not in ("trial", "stage", "metric"))
+"""The columns naming one run (its rows share them)."""
+PARAMETERS_FILE = "parameters.parquet"
+"""One row per run with overrides: :data:`RUN_IDENTITY` and one typed column per overridden field, named
+``section.field`` (empty where a run did not set that field); views join it to the runs on the run identity."""
 UNIT = ("demonstrator", "seed")
 """The statistical unit of every view: one (demonstrator, seed) run."""
 
@@ -104,6 +112,22 @@ def _fill_hardware(frame: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
     return frame
 
 
+def _read_whole(path: Path) -> pd.DataFrame | None:
+    """The parquet table at ``path``, or None when it is absent (and its CSV view too); a DataError if unreadable."""
+    if path.exists() and not path.is_file():
+        raise DataError(f"results table {path} is a directory, not a table; move it away (nothing was written)")
+    if not path.exists():
+        _absent_table(path)
+        return None
+    try:
+        # One read of the whole file: a parquet reader that opens the path more than once could otherwise mix
+        # two versions of a table that another process atomically replaced in between (its footer with the
+        # new file's bytes).
+        return pd.read_parquet(io.BytesIO(path.read_bytes()))
+    except Exception as error:  # noqa: BLE001 - pyarrow raises several unrelated types
+        raise DataError(f"results table {path} cannot be read ({error}); restore it or delete it to start afresh") from None
+
+
 def read_table(path: Path, columns: Sequence[str] = RUN_COLUMNS, key: Sequence[str] | None = None) -> pd.DataFrame:
     """Read a tidy table; an absent file is an empty table, a malformed one a DataError.
 
@@ -112,18 +136,9 @@ def read_table(path: Path, columns: Sequence[str] = RUN_COLUMNS, key: Sequence[s
     while its CSV view exists was lost: that is a DataError too, never an empty table.
     """
     path = Path(path)
-    if path.exists() and not path.is_file():
-        raise DataError(f"results table {path} is a directory, not a table; move it away (nothing was written)")
-    if not path.exists():
-        _absent_table(path)
+    frame = _read_whole(path)
+    if frame is None:
         return pd.DataFrame({c: pd.Series(dtype=object) for c in columns})
-    try:
-        # One read of the whole file: a parquet reader that opens the path more than once could otherwise mix
-        # two versions of a table that another process atomically replaced in between (its footer with the
-        # new file's bytes).
-        frame = pd.read_parquet(io.BytesIO(path.read_bytes()))
-    except Exception as error:  # noqa: BLE001 - pyarrow raises several unrelated types
-        raise DataError(f"results table {path} cannot be read ({error}); restore it or delete it to start afresh") from None
     if "demonstrator" in columns and "demonstrator" not in frame.columns:
         frame.insert(list(columns).index("demonstrator"), "demonstrator", 0)
     frame = _fill_hardware(frame, columns)
@@ -213,3 +228,44 @@ def describe_available(table: pd.DataFrame) -> str:
         return "nothing"
     groups = table.groupby("task")["method"].unique()
     return "; ".join(f"{task}: {', '.join(sorted(methods))}" for task, methods in groups.items())
+
+
+def _typed(table: pd.DataFrame) -> pd.DataFrame:
+    """The parameter columns of ``table`` in pandas' nullable dtypes (an int column with gaps stays int)."""
+    parameters = [c for c in table.columns if c not in RUN_IDENTITY]
+    return table.astype({c: table[c].convert_dtypes().dtype for c in parameters})
+
+
+def read_parameters(path: Path) -> pd.DataFrame:
+    """The parameters table at ``path`` (absent: an empty one), typed; malformed is a DataError."""
+    path = Path(path)
+    table = _read_whole(path)
+    if table is None:
+        return pd.DataFrame({c: pd.Series(dtype=object) for c in RUN_IDENTITY})
+    check_columns(table, RUN_IDENTITY, str(path))
+    return _typed(table)
+
+
+def upsert_parameters(path: Path, rows: pd.DataFrame) -> pd.DataFrame:
+    """Add runs' parameter rows (:data:`RUN_IDENTITY` plus their ``section.field`` columns) to the table at
+    ``path``, replacing a run's earlier row; a new field becomes a new column. Atomic, under a lock, with a
+    ``.csv`` view."""
+    check_columns(rows, RUN_IDENTITY, "new parameter rows")
+    path = Path(path)
+    with locked(path):
+        table = read_parameters(path)
+        merged = rows if table.empty else pd.concat([table, rows], ignore_index=True)
+        merged = merged.drop_duplicates(subset=list(RUN_IDENTITY), keep="last")
+        fields = sorted(c for c in merged.columns if c not in RUN_IDENTITY)
+        merged = _typed(merged[[*RUN_IDENTITY, *fields]].sort_values(list(RUN_IDENTITY), kind="stable")
+                        .reset_index(drop=True))
+        atomic_write(path, lambda tmp: merged.to_parquet(tmp, index=False))
+        atomic_write(path.with_suffix(".csv"), lambda tmp: merged.to_csv(tmp, index=False))
+    return merged
+
+
+def with_parameters(rows: pd.DataFrame, parameters: pd.DataFrame) -> pd.DataFrame:
+    """``rows`` (tidy rows of any table with the run identity) with their runs' parameter columns joined on
+    (empty for runs without overrides)."""
+    on = [c for c in RUN_IDENTITY if c in rows.columns and c in parameters.columns]
+    return rows.merge(parameters, on=on, how="left", validate="many_to_one")

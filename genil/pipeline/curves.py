@@ -19,12 +19,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.infra.results import RUN_KEY
+from genil.infra.results import RUN_IDENTITY
 
-IDENTITY = tuple(c for c in RUN_KEY if c not in ("trial", "stage", "metric"))
-"""The run columns of a curve row: the runs table's run identity (with its ``demonstrator`` column where it has one)."""
-CURVE_COLUMNS = (*IDENTITY, "model", "episode", "update", "env_step", "length", "learned_return", "true_return")
-CURVE_KEY = (*IDENTITY, "model", "episode")
+CURVE_COLUMNS = (*RUN_IDENTITY, "model", "episode", "update", "env_step", "length", "learned_return", "true_return")
+CURVE_KEY = (*RUN_IDENTITY, "model", "episode")
 CURVES_FILE = "ppo_curves.parquet"
 
 
@@ -38,7 +36,7 @@ def read_curve(directory: Path, model: int) -> list[dict] | None:
 
 
 def curve_rows(identity: dict, directory: Path, models: Iterable[int]) -> pd.DataFrame:
-    """Tidy curve rows of the PPO ``models`` of one run; ``identity`` holds the :data:`IDENTITY` columns."""
+    """Tidy curve rows of the PPO ``models`` of one run; ``identity`` holds the :data:`RUN_IDENTITY` columns."""
     rows = []
     for model in models:
         for episode, record in enumerate(read_curve(directory, model) or []):

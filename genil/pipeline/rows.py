@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pandas as pd
 
+from genil.configuration.config import ExperimentConfig, parameters
 from genil.core.data import DemoSet
 from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED
 from genil.infra.results import (
@@ -12,6 +15,12 @@ from genil.infra.results import (
     RUN_COLUMNS,
 )
 from genil.pipeline.run_spec import RunSpec
+
+
+def run_identity(spec: RunSpec, key: str) -> dict[str, Any]:
+    """The :data:`~genil.infra.results.RUN_IDENTITY` columns of a resolved run's rows."""
+    return {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
+            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key}
 
 
 def demo_returns(demo_set: DemoSet, horizon: int | None) -> tuple[float, float]:
@@ -34,8 +43,7 @@ def tidy_rows(spec: RunSpec, key: str, code: str, demo_set: DemoSet, extrapolati
               policies: list[dict], horizon: int | None) -> pd.DataFrame:
     """Tidy rows of one run; each stage's rows name the hardware that computed that stage, even when cached."""
     rows = []
-    base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
-            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key, "code_version": code}
+    base = {**run_identity(spec, key), "code_version": code}
     if extrapolation is not None:
         made_on = stage_hardware(extrapolation)
         for metric, value in sorted(extrapolation["metrics"].items()):
@@ -59,6 +67,10 @@ def tidy_rows(spec: RunSpec, key: str, code: str, demo_set: DemoSet, extrapolati
 def point_rows(spec: RunSpec, key: str, extrapolation: dict | None) -> pd.DataFrame:
     if extrapolation is None:
         return pd.DataFrame(columns=list(POINT_COLUMNS))
-    base = {"preset": spec.preset, "task": spec.task, "method": spec.method, "variant": spec.variant,
-            "demonstrator": spec.demonstrator, "seed": spec.seed, "config_hash": key}
+    base = run_identity(spec, key)
     return pd.DataFrame([{**base, **p} for p in extrapolation["points"]], columns=list(POINT_COLUMNS))
+
+
+def parameter_rows(spec: RunSpec, key: str, config: ExperimentConfig) -> pd.DataFrame:
+    """The run's row of the parameters table: its identity and its overridden fields' values from ``config``."""
+    return pd.DataFrame([{**run_identity(spec, key), **parameters(config, spec.overrides)}])

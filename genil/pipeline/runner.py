@@ -24,21 +24,24 @@ from genil.infra.errors import GenilError, unknown_name
 from genil.infra.progress import make_log
 from genil.infra.provenance import code_version, record_run
 from genil.infra.results import (
+    PARAMETERS_FILE,
     POINT_COLUMNS,
     POINT_KEY,
     POINTS_FILE,
     RUN_COLUMNS,
+    RUN_IDENTITY,
     RUN_KEY,
     check_results,
     table_path,
     upsert,
+    upsert_parameters,
 )
-from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE, IDENTITY, curve_rows
+from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE, curve_rows
 from genil.pipeline.demos import load_or_create_demos
 from genil.pipeline.extrapolation_stage import extrapolation_stage
 from genil.pipeline.fit_stage import fit_or_load
 from genil.pipeline.policy_stage import policy_stage
-from genil.pipeline.rows import demo_returns, point_rows, tidy_rows
+from genil.pipeline.rows import demo_returns, parameter_rows, point_rows, run_identity, tidy_rows
 from genil.pipeline.run_spec import RunContext, RunSpec, resolve_run
 from genil.pipeline.stages import CorruptStage, read_extrapolation
 
@@ -70,9 +73,7 @@ def check_storable(run: RunContext, results_dir: Path) -> None:
     or hold this run under another config hash."""
     spec = run.spec
     check_variant(results_dir, spec.variant, run.config)
-    check_results(results_dir, spec.preset, {"preset": spec.preset, "task": spec.task, "method": spec.method,
-                                             "variant": spec.variant, "demonstrator": spec.demonstrator,
-                                             "seed": spec.seed, "config_hash": run.key})
+    check_results(results_dir, spec.preset, run_identity(spec, run.key))
 
 
 def check_horizon(demo_set: DemoSet, horizon: int | None) -> None:
@@ -136,7 +137,9 @@ def execute(
         upsert(table_path(results_dir, spec.preset), rows, RUN_KEY, RUN_COLUMNS)
     if not points.empty:
         upsert(table_path(results_dir, spec.preset, POINTS_FILE), points, POINT_KEY, POINT_COLUMNS)
-    curves = curve_rows({c: rows[c].iloc[0] for c in IDENTITY}, directory, [p["trial"] for p in policies]) if policies else None
+    if spec.overrides and not rows.empty:
+        upsert_parameters(table_path(results_dir, spec.preset, PARAMETERS_FILE), parameter_rows(spec, key, config))
+    curves = curve_rows({c: rows[c].iloc[0] for c in RUN_IDENTITY}, directory, [p["trial"] for p in policies]) if policies else None
     if curves is not None and not curves.empty:
         upsert(table_path(results_dir, spec.preset, CURVES_FILE), curves, CURVE_KEY, CURVE_COLUMNS)
     return RunResult(spec, directory, rows, points, cached)
