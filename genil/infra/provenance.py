@@ -24,7 +24,7 @@ PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "nump
 
 def code_version() -> str:
     """The git commit of this checkout (``+dirty`` with local changes), else the package version."""
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the checkout: genil/infra/provenance.py
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True, check=True
