@@ -11,7 +11,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_points, load_runs, table_path, upsert
+from genil.infra.results import (
+    PARAMETERS_FILE,
+    RUN_COLUMNS,
+    RUN_KEY,
+    load_points,
+    load_runs,
+    read_parameters,
+    table_path,
+    upsert,
+    upsert_parameters,
+)
 from genil.views.reports import mean_extrapolation
 from paper_figures import figure3, figure4, literature
 from paper_figures.__main__ import main
@@ -160,6 +170,8 @@ def test_figure4_draws_the_within_seed_std_axis_only_with_several_models(smoke_r
     # The same runs with one PPO model each: the within-seed std is undefined, so no right axis at all.
     runs = pd.read_parquet(table_path(results, "smoke"))
     upsert(table_path(tmp_path, "smoke"), runs[runs["trial"] == 0], RUN_KEY, RUN_COLUMNS)
+    upsert_parameters(table_path(tmp_path, "smoke", PARAMETERS_FILE),
+                      read_parameters(table_path(results, "smoke", PARAMETERS_FILE)))
     single = figure4.per_seed(tmp_path, "smoke")
     assert (single["n_models"] == 1).all() and single["model_std"].isna().all()
     fig = figure4.task_figure(single, "halfcheetah", "smoke")

@@ -38,7 +38,17 @@ from stable_baselines3 import PPO
 
 from genil.core.data import DemoSet
 from genil.core.reward.model import RewardModel
-from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
+from genil.infra.results import (
+    PARAMETERS_FILE,
+    POINT_COLUMNS,
+    POINTS_FILE,
+    RUN_COLUMNS,
+    RUN_KEY,
+    read_parameters,
+    read_table,
+    table_path,
+    upsert,
+)
 from genil.pipeline.run_spec import RunSpec, resolve_run
 from genil.pipeline.runner import execute
 
@@ -150,6 +160,8 @@ def check_no_corrupt_files(*roots: Path) -> list[Path]:
                 PPO.load(path)
             elif name == POINTS_FILE:
                 read_table(path, POINT_COLUMNS)
+            elif name == PARAMETERS_FILE:
+                read_parameters(path)
             elif name.endswith(".parquet"):
                 read_table(path)
             elif name.endswith(".csv"):
