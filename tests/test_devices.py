@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import torch
+from test_faults import _one_error_line
 
 from genil.cli import main
 from genil.configuration.config import preset
@@ -46,12 +47,6 @@ def test_select_device_sets_the_variable_workers_inherit(no_gpu):
     assert select_device("auto") == "cpu"
     assert devices.device_setting() == "auto"
     assert select_device(None) == "cpu" and devices.device_setting() == "auto", "None keeps the setting"
-
-
-def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err
-    assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
-    return err
 
 
 def test_cuda_without_a_gpu_is_one_error_line_before_any_work(no_gpu, capsys, tmp_path):
