@@ -38,7 +38,12 @@ REWARD_SCALINGS = ("return_std", "step_std_clip", "none")
 
 @dataclass(frozen=True)
 class PPOConfig:
-    """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn)."""
+    """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn).
+
+    ``backend``: ``sb3`` (SB3's ``PPO``, every task) or ``numpy`` (SB3's ``PPO`` with its minibatch update
+    computed in NumPy, :mod:`genil.pipeline.ppo_numpy`: the same algorithm, several times faster per CPU-second
+    on MuJoCo's MLP policies; MuJoCo only, always on the CPU).
+    """
 
     n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")
     batch_size: int = bounded(64, ge=2, why="(SB3 normalises advantages per batch)")
@@ -49,6 +54,7 @@ class PPOConfig:
     clip_range: float = bounded(0.2, gt=0)
     ent_coef: float = bounded(0.0, ge=0)
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
+    backend: Literal["sb3", "numpy"] = "sb3"
 
     def __post_init__(self) -> None:
         check_fields(self, "ppo")
@@ -250,6 +256,12 @@ class ExperimentConfig:
             "demos.normalize",
             "is for state-vector (MuJoCo) tasks; set demos.normalize=false for Atari",
         )
+        for section in ("demos", "policy"):
+            require(
+                not (self.section(section).ppo.backend == "numpy" and task.domain == "atari"),
+                f"{section}.ppo.backend",
+                "numpy covers MLP policies on state vectors, not Atari's CNN; set it to sb3",
+            )
         require(
             not (self.policy.normalize_observations and task.domain == "atari"),
             "policy.normalize_observations",
@@ -350,6 +362,21 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
                     raise ConfigError(f"override {key!r}: {name!r} is a value, not a section")
                 node = node.setdefault(name, {})
     return data
+
+
+KEY_OMITTED_AT = {"backend": "sb3"}
+"""Fields added after cache keys existed, left out of a key at the value every older key meant (so keys stay)."""
+
+
+def key_data(obj: Any) -> Any:
+    """``obj`` as :func:`to_dict` gives it, less the :data:`KEY_OMITTED_AT` fields at those values: what keys hash."""
+
+    def strip(data: Any) -> Any:
+        if isinstance(data, dict):
+            return {k: strip(v) for k, v in data.items() if not (k in KEY_OMITTED_AT and v == KEY_OMITTED_AT[k])}
+        return data
+
+    return strip(to_dict(obj))
 
 
 def to_dict(obj: Any) -> Any:

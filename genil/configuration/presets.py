@@ -15,6 +15,10 @@ from genil.infra.errors import ConfigError, unknown_name
 
 # PPO settings that learn quickly on HalfCheetah/Hopper at CPU budgets (smoke and small presets).
 _FAST_MUJOCO_PPO = dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0)
+# The policy stage's PPO on MuJoCo: SB3's, with its minibatch update in NumPy (same algorithm, ~2x the env-steps per
+# CPU-second; parity and throughput in benchmarks/ppo_parity.md). Demonstrators keep SB3's own update, so every
+# demonstrator of a preset, the pilot's and later ones, comes from one trainer.
+_MUJOCO_POLICY_BACKEND = "numpy"
 _ATARI_PPO = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
 
 
@@ -34,7 +38,7 @@ def _smoke(task: Task) -> dict[str, Any]:
             snippets=dict(n_pairs=600, min_length=20, max_length=60),
             reward=dict(epochs=2),
             policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2,
-                        ppo=dict(n_steps=256, batch_size=64, n_epochs=2)),
+                        ppo=dict(n_steps=256, batch_size=64, n_epochs=2, backend=_MUJOCO_POLICY_BACKEND)),
         )
     return dict(
         demos=dict(
@@ -74,7 +78,7 @@ def _small(task: Task) -> dict[str, Any]:
             # of one env; under a minute per policy); one policy per learned reward (seeds give the spread).
             # Observations normalised for the policy (measured: higher true return for GenIL and the oracle).
             policy=dict(updates=100, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
-                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256)),
+                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256, backend=_MUJOCO_POLICY_BACKEND)),
         )
     return dict(
         # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
@@ -94,7 +98,7 @@ def _paper(task: Task) -> dict[str, Any]:
     if task.domain == "mujoco":
         return dict(
             demos=dict(),  # the dataclass defaults are the paper's MuJoCo settings (baselines PPO + VecNormalize)
-            policy=dict(updates=480, n_models=5, normalize_observations=True),
+            policy=dict(updates=480, n_models=5, normalize_observations=True, ppo=dict(backend=_MUJOCO_POLICY_BACKEND)),
         )
     return dict(
         demos=dict(

@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from genil.configuration.config import DemoConfig, ExperimentConfig, to_dict
+from genil.configuration.config import DemoConfig, ExperimentConfig, key_data, to_dict
 from genil.core.data import DemoSet, Trajectory
 from genil.core.tasks import Task, get_task
 from genil.infra.devices import selected_device
@@ -34,7 +34,7 @@ from genil.infra.provenance import hardware
 from genil.infra.seeding import derive_seed
 from genil.infra.store import atomic_write, content_hash, locked, write_json
 from genil.pipeline.demonstrators import room_ratio
-from genil.pipeline.rollouts import make_ppo, record_episodes
+from genil.pipeline.rollouts import make_ppo, ppo_class, ppo_device, record_episodes
 
 DEMOS_CODE_VERSION = 2
 
@@ -44,7 +44,7 @@ NOT_IN_KEY = ("n_demonstrators", "min_room_above_good", "misordered")
 
 
 def demos_key(task: Task, config: DemoConfig, demonstrator: int) -> str:
-    demos = {k: v for k, v in to_dict(config).items() if k not in NOT_IN_KEY}
+    demos = {k: v for k, v in key_data(config).items() if k not in NOT_IN_KEY}
     return content_hash({"task": task.name, "task_spec": to_dict(task), "demos": demos, "demonstrator": demonstrator,
                          "code": DEMOS_CODE_VERSION})
 
@@ -73,7 +73,6 @@ def train_demonstrator(task: Task, config: DemoConfig, demonstrator: int, direct
     when its model file exists; its ``VecNormalize`` statistics are written first.
     Returns the update training resumed from (None when it started at 0 or was cached).
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
     saved = [c for c in config.checkpoints if checkpoint_path(directory, c).is_file()]
@@ -86,7 +85,8 @@ def train_demonstrator(task: Task, config: DemoConfig, demonstrator: int, direct
     if config.normalize:
         venv = (VecNormalize.load(str(normalizer_path(directory, start)), venv) if start
                 else VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=config.ppo.gamma))
-    model = (PPO.load(checkpoint_path(directory, start), env=venv, device=selected_device()) if start
+    model = (ppo_class(config.ppo).load(checkpoint_path(directory, start), env=venv, device=ppo_device(config.ppo))
+             if start
              else make_ppo(task, venv, config.ppo, seed))
 
     def save(update: int) -> None:

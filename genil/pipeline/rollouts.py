@@ -27,11 +27,25 @@ Act = Callable[[np.ndarray], np.ndarray]
 """A policy for a VecEnv: obs (n_envs, *obs_shape) -> actions (n_envs, *action_shape)."""
 
 
-def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
-    """An SB3 PPO on ``venv`` with the task's policy kind, on the selected device (:mod:`genil.infra.devices`)."""
+def ppo_class(ppo: PPOConfig):
+    """The PPO class of ``ppo.backend``: SB3's ``PPO`` or :class:`genil.pipeline.ppo_numpy.NumpyPPO` (a subclass)."""
+    if ppo.backend == "numpy":
+        from genil.pipeline.ppo_numpy import NumpyPPO
+
+        return NumpyPPO
     from stable_baselines3 import PPO
 
-    return PPO(
+    return PPO
+
+
+def ppo_device(ppo: PPOConfig) -> str:
+    """Where a PPO of ``ppo`` computes: the selected device, but always the CPU for the numpy backend."""
+    return "cpu" if ppo.backend == "numpy" else selected_device()
+
+
+def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
+    """A PPO of ``ppo.backend`` on ``venv`` with the task's policy kind, on :func:`ppo_device`."""
+    return ppo_class(ppo)(
         "CnnPolicy" if task.domain == "atari" else "MlpPolicy",
         venv,
         n_steps=ppo.n_steps,
@@ -44,7 +58,7 @@ def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
         ent_coef=ppo.ent_coef,
         policy_kwargs=None if task.domain == "atari" else {"log_std_init": ppo.log_std_init},
         seed=seed,
-        device=selected_device(),
+        device=ppo_device(ppo),
         verbose=0,
     )
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from genil.configuration.config import ExperimentConfig, resolve_config, to_dict
+from genil.configuration.config import ExperimentConfig, key_data, resolve_config
 from genil.configuration.registry import get_method
 from genil.core.data import DemoSet
 from genil.core.tasks import Task, get_task
@@ -89,8 +89,8 @@ def run_key(spec: RunSpec, config: ExperimentConfig, task: Task, method: Method,
             "method": spec.method,
             "seed": spec.seed,
             "demos": demos,
-            "sections": {name: to_dict(config.section(name)) for name in method.sections},
-            "policy": to_dict(config.policy),
+            "sections": {name: key_data(config.section(name)) for name in method.sections},
+            "policy": key_data(config.policy),
             "code": RUN_CODE_VERSION,
         }
     )
