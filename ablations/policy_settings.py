@@ -8,7 +8,14 @@ the reward-learning config and the seed), so what differs is PPO on it:
   learned reward (the ``small``/``paper`` MuJoCo default), ``return_std`` scaling;
 * ``no-obs-norm``: raw observations, ``return_std`` scaling;
 * ``step-std-clip``: raw observations and the T-REX reference wrapper's
-  per-step scaling (learned rewards only, so the oracle does not run it).
+  per-step scaling (learned rewards only, so the oracle does not run it);
+* ``fast-307k``: the ``small`` MuJoCo policy stage's quick PPO (4 envs x 256
+  steps per update, gamma 0.98, lambda 0.92, initial log-std -1) for 300
+  updates (307k steps), observations normalised;
+* ``demonstrator-ppo-<N>k``: the demonstrators' PPO (SB3's defaults, 4 envs x
+  512 steps per update) for N thousand steps, observations normalised; with
+  ``-scaled`` the oracle's true reward is scaled as ``VecNormalize`` scales it
+  (``policy.scale_true_reward``), as the demonstrators were trained.
 
 Each setting states every field it compares, not only its change from the
 preset, so its rows keep their meaning when a preset's default changes. Rows
@@ -18,7 +25,8 @@ variant registry like any ``--variant``.
 Rows go to ``<results-dir>/<preset>/runs.parquet`` (default results dir:
 ``results/<preset>/policy_settings``, apart from the main table), and
 ``<results-dir>/summary.md`` gives per task, method and setting the mean and
-sample sd over units of the true return and the demonstrator-normalised score.
+sample sd over units of the true return and the demonstrator-normalised score, and
+the score's interquartile mean (IQM) over units.
 """
 
 from __future__ import annotations
@@ -42,16 +50,29 @@ from genil.configuration.arguments import (
     default_cache,
 )
 from genil.configuration.variants import variant_label
+from genil.estimators.stats import iqm
 from genil.infra.results import UNIT, load_runs
 from genil.infra.store import write_text
 from genil.pipeline.grid import GridOptions, expand, run_grid
 from genil.views.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
 
+_DEMONSTRATOR_PPO = ("policy.n_envs=4", "policy.ppo.n_steps=512", "policy.ppo.gamma=0.99", "policy.ppo.gae_lambda=0.95",
+                     "policy.ppo.log_std_init=0.0")
+_FAST_PPO = ("policy.n_envs=4", "policy.ppo.n_steps=256", "policy.ppo.gamma=0.98", "policy.ppo.gae_lambda=0.92",
+             "policy.ppo.log_std_init=-1.0")
+_OBS_NORM = ("policy.normalize_observations=true", "policy.reward_scaling=return_std")
 SETTINGS: dict[str, tuple[str, ...]] = {
-    "obs-norm": ("policy.normalize_observations=true", "policy.reward_scaling=return_std"),
+    "obs-norm": _OBS_NORM,
     "no-obs-norm": ("policy.normalize_observations=false", "policy.reward_scaling=return_std"),
     "step-std-clip": ("policy.normalize_observations=false", "policy.reward_scaling=step_std_clip"),
+    "fast-307k": (*_FAST_PPO, "policy.updates=300", *_OBS_NORM, "policy.scale_true_reward=false"),
+    "demonstrator-ppo-246k": (*_DEMONSTRATOR_PPO, "policy.updates=120", *_OBS_NORM, "policy.scale_true_reward=false"),
+    "demonstrator-ppo-246k-scaled": (*_DEMONSTRATOR_PPO, "policy.updates=120", *_OBS_NORM,
+                                     "policy.scale_true_reward=true"),
+    "demonstrator-ppo-369k-scaled": (*_DEMONSTRATOR_PPO, "policy.updates=180", *_OBS_NORM,
+                                     "policy.scale_true_reward=true"),
 }
+DEFAULT_SETTINGS = ("obs-norm", "no-obs-norm", "step-std-clip")
 LEARNED_REWARD_ONLY = {"step-std-clip"}
 METRICS = ("return_mean", "normalized_score")
 
@@ -77,9 +98,11 @@ def summary(results_dir: Path, preset: str) -> str:
                 for metric in METRICS:
                     values = unit_means(mine[mine["metric"] == metric])["value"]
                     cells += [f"{fmt(values.mean(), 3)} ± {fmt(values.std(ddof=1), 3)}"]
+                cells.append(fmt(iqm(values), 3))  # of the last metric, the normalised score
                 units = len(mine[list(UNIT)].drop_duplicates())
                 lines.append([task, f"`{method}`", setting, str(units), *cells])
-    header = ["task", "method", "setting", "units", "true return (mean ± sd)", "normalised score (mean ± sd)"]
+    header = ["task", "method", "setting", "units", "true return (mean ± sd)", "normalised score (mean ± sd)",
+              "normalised score IQM"]
     text = "\n".join([
         f"# Policy-stage settings (preset `{preset}`)",
         "",
@@ -89,7 +112,7 @@ def summary(results_dir: Path, preset: str) -> str:
         "",
         *(f"- `{s}`: {', '.join(f'`{o}`' for o in SETTINGS[s])}" for s in SETTINGS),
         "",
-        markdown_table(header, lines, "lllrrr"),
+        markdown_table(header, lines, "lllrrrr"),
     ])
     write_text(Path(results_dir) / "summary.md", text)
     return text
@@ -100,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_tasks(parser, default=["halfcheetah", "hopper"])
     add_methods(parser, default=["genil", "oracle"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(DEFAULT_SETTINGS))
     add_preset(parser, "small")
     parser.add_argument("--jobs", type=int, default=1)
     add_results_dir(parser, None, "where the rows go (default: results/<preset>/policy_settings)")

@@ -162,7 +162,10 @@ class PolicyConfig(_UpdateBudget):
     gives the policy running-normalised observations (the reward net still
     sees raw states); off in the dataclass and at ``smoke``, on for MuJoCo at
     ``small`` and ``paper`` (as in the T-REX/GenIL reference code; measured by
-    ``python -m ablations.policy_settings``).
+    ``python -m ablations.policy_settings``). ``scale_true_reward``: PPO on
+    the true reward (the ``oracle``) sees it scaled by the running std of its
+    discounted return, as SB3's ``VecNormalize`` scales rewards (and as the
+    demonstrators' PPO sees it); off, the true reward is given unscaled.
     """
 
     updates: int = bounded(480, ge=1)
@@ -173,6 +176,7 @@ class PolicyConfig(_UpdateBudget):
     control_cost_weight: float = bounded(0.0, ge=0)
     alive_bonus: float = bounded(0.0)
     normalize_observations: bool = False
+    scale_true_reward: bool = False
     max_episode_steps: int | None = bounded(None, ge=MIN_EVALUATION_STEPS,
                                             why="(a shorter evaluation measures next to nothing)")
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -364,7 +368,7 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
     return data
 
 
-KEY_OMITTED_AT = {"backend": "sb3"}
+KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False}
 """Fields added after cache keys existed, left out of a key at the value every older key meant (so keys stay)."""
 
 

@@ -340,7 +340,9 @@ def train_policy(
 
     With ``config.normalize_observations`` the policy sees observations through
     a ``VecNormalize`` (observations only) *outside* the learned-reward
-    wrapper, so the reward net still gets raw states.
+    wrapper, so the reward net still gets raw states. On the true reward with
+    ``config.scale_true_reward`` the same ``VecNormalize`` also scales the
+    reward PPO sees (its ``Monitor`` below still records true returns).
     """
     venv = task.make_vec_env(config.n_envs, seed, max_episode_steps=config.max_episode_steps)
     callbacks = [progress_callback(f"PPO {task.name}", config.updates, log, steps_per_update=config.steps_per_update)]
@@ -357,8 +359,10 @@ def train_policy(
         callbacks.insert(0, RelabelRollout(venv))
     curve = EpisodeCurve(learned_env)
     callbacks.append(curve)
-    if config.normalize_observations:
-        venv = VecNormalize(venv, norm_obs=True, norm_reward=False, gamma=config.ppo.gamma)
+    scale_reward = reward_fn is None and config.scale_true_reward
+    if config.normalize_observations or scale_reward:
+        venv = VecNormalize(venv, norm_obs=config.normalize_observations, norm_reward=scale_reward,
+                            gamma=config.ppo.gamma)
     model = make_ppo(task, venv, config.ppo, seed)
     model.learn(total_timesteps=config.timesteps, callback=CallbackList(callbacks))
     venv.close()
