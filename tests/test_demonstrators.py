@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from genil.cli import main
 from genil.configuration.config import preset, resolve_config
@@ -22,6 +23,7 @@ from genil.pipeline.demos import (
     room_above_good,
 )
 from genil.pipeline.grid import expand
+from genil.pipeline.rollouts import ppo_class
 from genil.views.leaderboard import write_leaderboard
 from genil.views.reports import unit_means, write_comparison
 
@@ -75,8 +77,9 @@ def test_bad_demonstrator_choices_are_refused_before_any_compute(tmp_path, capsy
     assert not (tmp_path / "cache" / "demos").exists() and not (tmp_path / "results" / "smoke").exists()
 
 
-def test_a_killed_demonstrator_resumes_with_the_uninterrupted_result(tmp_path):
-    config = resolve_config("smoke", "halfcheetah", TINY)
+@pytest.mark.parametrize("backend", ["sb3", "numpy"])
+def test_a_killed_demonstrator_resumes_with_the_uninterrupted_result(tmp_path, backend):
+    config = resolve_config("smoke", "halfcheetah", (*TINY, f"demos.ppo.backend={backend}"))
     quiet = lambda _: None  # noqa: E731
     uninterrupted, _ = load_or_create_demos(config, tmp_path / "a", quiet, 1, check=False)
     directory = demos_dir(tmp_path / "b", get_task("halfcheetah"), config.demos, 1)
@@ -94,6 +97,12 @@ def test_a_killed_demonstrator_resumes_with_the_uninterrupted_result(tmp_path):
         np.testing.assert_array_equal(a.observations, b.observations)
         np.testing.assert_array_equal(a.actions, b.actions)
     assert normalizer_path(directory, 8).is_file(), "VecNormalize statistics are saved with every checkpoint"
+    # Both runs end in the same parameters and Adam state, bit for bit (loaded as the demonstrator code loads them).
+    ends = [ppo_class(config.demos.ppo).load(checkpoint_path(d, 8)).policy for d in
+            (demos_dir(tmp_path / "a", get_task("halfcheetah"), config.demos, 1), directory)]
+    assert all(torch.equal(a, b) for a, b in zip(*(p.parameters() for p in ends), strict=True))
+    for a, b in zip(*(p.optimizer.state_dict()["state"].values() for p in ends), strict=True):
+        assert all(torch.equal(a[name], b[name]) for name in ("step", "exp_avg", "exp_avg_sq"))
 
 
 def _demo_set(bad: float, good: float, unseen: tuple[float, ...]) -> DemoSet:

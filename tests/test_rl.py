@@ -11,6 +11,7 @@ from genil.core.reward.config import RewardConfig
 from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
 from genil.infra.errors import ConfigError
+from genil.pipeline.ppo_numpy import NumpyPPO
 from genil.pipeline.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate
 from genil.pipeline.rollouts import record_episodes
 
@@ -264,6 +265,7 @@ def test_observation_normalisation_is_outside_the_reward_wrapper():
         return np.zeros(len(states))
 
     trained = rl.train_policy(task, config, seed=0, log=lambda _m: None, reward_fn=reward_fn)
+    assert type(trained.model) is NumpyPPO, "the smoke preset's MuJoCo policy stage runs ppo.backend=numpy"
     normalizer = trained.obs_normalizer
     assert isinstance(normalizer, VecNormalize) and isinstance(normalizer.venv, LearnedRewardVecEnv)
     assert normalizer.norm_obs and not normalizer.norm_reward and not normalizer.training

@@ -210,6 +210,7 @@ class NumpyPPO(PPO):
         terms: list[dict[str, float]] = []
         continue_training = True
         for _ in range(self.n_epochs):
+            epoch_start = len(terms)
             order = np.random.permutation(n)  # SB3's RolloutBuffer.get draws the same permutation per epoch
             for start in range(0, n, self.batch_size):
                 index = order[start:start + self.batch_size]
@@ -225,9 +226,14 @@ class NumpyPPO(PPO):
             if not continue_training:
                 break
         params.store()
-        for key in ("entropy_loss", "policy_loss", "value_loss", "approx_kl", "clip_fraction"):
+        for key in ("entropy_loss", "policy_loss", "value_loss", "clip_fraction"):
             self.logger.record(f"train/{'policy_gradient_loss' if key == 'policy_loss' else key}",
                                float(np.mean([t[key] for t in terms])))
+        # As SB3 logs them: the approximate KL averaged over the last epoch only, the loss of the last minibatch.
+        self.logger.record("train/approx_kl", float(np.mean([t["approx_kl"] for t in terms[epoch_start:]])))
+        last = terms[-1]
+        self.logger.record("train/loss", last["policy_loss"] + self.ent_coef * last["entropy_loss"]
+                           + self.vf_coef * last["value_loss"])
         self.logger.record("train/explained_variance",
                            explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
         self.logger.record("train/std", float(np.exp(params.log_std).mean()))
