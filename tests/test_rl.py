@@ -322,3 +322,34 @@ def test_training_curve_on_the_true_reward_has_no_learned_return():
     config = dataclasses.replace(preset("smoke", "hopper").policy, updates=1)
     episodes = rl.train_policy(get_task("hopper"), config, seed=0, log=lambda _m: None).episodes
     assert episodes and all(e["learned_return"] is None for e in episodes)
+
+
+@pytest.mark.parametrize("normalize_observations", [False, True])
+def test_a_scaled_true_reward_reaches_ppo_scaled_while_the_curve_keeps_true_returns(monkeypatch, normalize_observations):
+    """policy.scale_true_reward: PPO's rollout rewards are the true ones over VecNormalize's return std."""
+    task = get_task("hopper")
+    config = dataclasses.replace(preset("smoke", "hopper").policy, updates=2, scale_true_reward=True,
+                                 normalize_observations=normalize_observations)
+    seen = {}
+
+    class Inspect(rl.EpisodeCurve):
+        def _on_rollout_end(self):
+            super()._on_rollout_end()
+            seen["rewards"] = self.model.rollout_buffer.rewards.copy()
+
+    monkeypatch.setattr(rl, "EpisodeCurve", Inspect)
+    trained = rl.train_policy(task, config, seed=0, log=lambda _m: None)
+    normalizer = trained.obs_normalizer
+    assert normalizer.norm_reward and normalizer.norm_obs is normalize_observations
+    expected = normalizer.ret_rms.var ** 0.5
+    monitor_rewards = [round(r, 6) for m in trained.model.env.unwrapped.envs for r in m.get_episode_rewards()]
+    assert trained.episodes and sorted(e["true_return"] for e in trained.episodes) == sorted(monitor_rewards)
+    # Hopper's true step reward is ~1 (alive bonus) early on; scaled by a return std of several, it is far smaller.
+    assert expected > 2 and np.abs(seen["rewards"]).mean() < 0.5
+
+
+def test_the_true_reward_is_unscaled_by_default():
+    config = dataclasses.replace(preset("smoke", "hopper").policy, updates=1)
+    assert not config.scale_true_reward
+    trained = rl.train_policy(get_task("hopper"), config, seed=0, log=lambda _m: None)
+    assert trained.obs_normalizer is None  # no VecNormalize: the rewards go to PPO as the env gives them
