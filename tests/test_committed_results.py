@@ -101,8 +101,12 @@ def test_the_confirmatory_plan_is_separate_from_the_pilot():
     pilot = load_plan(ROOT / "results" / PRESET / "analysis.toml")
     confirmatory = load_plan(ROOT / "results" / PRESET / "analysis_confirmatory.toml")
     runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
-    assert set(pilot.demonstrators) == set(runs.loc[runs["task"].isin(pilot.tasks), "demonstrator"])
-    assert confirmatory.demonstrators == tuple(range(5, 25)) and not set(confirmatory.demonstrators) & set(runs["demonstrator"])
+    assert confirmatory.tasks == pilot.tasks
+    for task in pilot.tasks:
+        assert set(pilot.demonstrators_of(task)) == set(runs.loc[runs["task"] == task, "demonstrator"]), task
+        # 20 new demonstrators per task; one that fails the demonstrator checks is replaced by the next seed
+        seeds = confirmatory.demonstrators_of(task)
+        assert len(seeds) == 20 and min(seeds) == 5 and not set(seeds) & set(runs["demonstrator"]), task
     assert (confirmatory.comparisons, confirmatory.margins, confirmatory.alpha) == (pilot.comparisons, pilot.margins, pilot.alpha)
 
 

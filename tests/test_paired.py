@@ -159,6 +159,52 @@ def test_the_plan_runs_exactly_as_written(nested_results, tmp_path, markdown_tab
         load_plan(path)
 
 
+def table_plan(path, **per_task: str):
+    """The test plan with a ``[demonstrators]`` table ``task = "seeds"`` in place of the one string; loaded."""
+    text = PLAN.format(demonstrators="-", family="tasks").replace('demonstrators = "-"\n', "")
+    path.write_text(text + "\n[demonstrators]\n" + "".join(f'{task} = "{seeds}"\n' for task, seeds in per_task.items()))
+    return load_plan(path)
+
+
+def test_a_string_plan_gives_every_task_the_same_demonstrators(tmp_path):
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN.format(demonstrators="0, 2-5", family="tasks"))
+    plan = load_plan(path)
+    assert plan.demonstrators_text == "0, 2-5"
+    assert [plan.demonstrators_of(task) for task in plan.tasks] == [(0, 2, 3, 4, 5)] * 2
+
+
+def test_a_table_plan_keeps_each_tasks_own_demonstrators(nested_results, tmp_path, markdown_tables):
+    plan = table_plan(tmp_path / "plan.toml", hopper="1, 3-5", halfcheetah="0-2")
+    assert (plan.demonstrators_of("halfcheetah"), plan.demonstrators_of("hopper")) == ((0, 1, 2), (1, 3, 4, 5))
+    text = write_plan_report(plan, nested_results)
+    assert "; demonstrators halfcheetah 0-2; hopper 1, 3-5; test paired-t" in text  # in the plan's task order
+    frame = pd.read_csv(nested_results / "small" / "analysis_test.csv")
+    for task, kept in (("halfcheetah", [0, 1, 2]), ("hopper", [1, 3, 4, 5])):
+        for metric in ("spearman", "normalized_score"):
+            row = frame[(frame["task"] == task) & (frame["metric"] == metric)].iloc[0]
+            means = by_hand(nested_results, metric, task).loc[kept]
+            assert row["n_demonstrators"] == len(kept)
+            assert row["p"] == pytest.approx(sps.ttest_rel(means["genil"], means["trex"]).pvalue, rel=1e-9)
+    text = write_plan_report(table_plan(tmp_path / "plan.toml", halfcheetah="0-5", hopper="6-9"), nested_results)
+    assert [r[2] for r in markdown_tables(text)[0][1:]] == ["`halfcheetah`"] * 2
+    assert "left out (no rows from its demonstrators): hopper (demonstrators 6, 7, 8, 9 asked for, 0, 1, 2, 3, 4, 5" in text
+
+
+def test_a_table_plan_must_name_exactly_the_plans_tasks(nested_results, tmp_path, capsys):
+    path = tmp_path / "plan.toml"
+    with pytest.raises(GenilError, match=r"\[demonstrators\] table must name exactly .* missing \['hopper'\], extra \[\]"):
+        table_plan(path, halfcheetah="0-5")
+    with pytest.raises(GenilError, match=r"\[demonstrators\] table must name exactly .* extra \['walker'\]"):
+        table_plan(path, halfcheetah="0-5", hopper="0-5", walker="0-5")
+    with pytest.raises(GenilError, match=r"demonstrators\.hopper: demonstrators 'x' is not a list"):
+        table_plan(path, halfcheetah="0-5", hopper="x")
+    table_plan(path, halfcheetah="6-7", hopper="8-9")
+    assert main(["compare", "--plan", str(path), "--results-dir", str(nested_results)]) == 2
+    assert "come from demonstrators halfcheetah 6, 7; hopper 8, 9; the table has demonstrators " \
+           "halfcheetah 0, 1, 2, 3, 4, 5; hopper 0, 1, 2, 3, 4, 5" in capsys.readouterr().err
+
+
 def test_planner_power_counts_and_effect_interval():
     assert float(paired_power(0.0, 10, 0.05)) == pytest.approx(0.05)
     n = demonstrators_needed(1.0, 0.8, 0.025)

@@ -1,7 +1,10 @@
 """The pre-specified analysis: a committed plan file (``results/<preset>/analysis.toml``) and its one report.
 
 A plan names, before the rows exist, the method, the comparisons (the other
-method and its metrics), the tasks, the demonstrators whose rows count, the
+method and its metrics), the tasks, the demonstrators whose rows count (one list
+for every task, ``demonstrators = "5-24"``, or a ``[demonstrators]`` table
+with each task's own, since a demonstrator that fails the demonstrator checks
+is replaced by the next seed on its task only), the
 test (paired t over demonstrators, :mod:`genil.estimators.paired`), alpha, the Holm
 family (``"tasks"``: across the tasks of each comparison and metric;
 ``"plan"``: across every test in the plan) and per metric an equivalence
@@ -29,6 +32,7 @@ from genil.views.reports import comparison_rows, describe_unit, models_text, pro
 PLAN_FILE = "analysis.toml"
 TESTS = ("paired-t",)
 FAMILIES = ("tasks", "plan")
+PerTask = tuple[tuple[str, tuple[int, ...]], ...]  # ((task, (demonstrator seed, ...)), ...)
 KEYS = {"name", "description", "preset", "method", "tasks", "demonstrators", "test", "alpha", "family",
         "min_demonstrators", "report", "metrics", "margins", "comparisons"}
 
@@ -52,7 +56,12 @@ def parse_demonstrators(text: str, where: str) -> tuple[int, ...]:
 
 @dataclass(frozen=True)
 class AnalysisPlan:
-    """A validated plan file; ``comparisons`` is ``((other method, (metric, ...)), ...)``."""
+    """A validated plan file; ``comparisons`` is ``((other method, (metric, ...)), ...)``.
+
+    ``demonstrators`` is ``((task, (seed, ...)), ...)`` in the order of ``tasks``;
+    ``demonstrators_text`` is how the report states them (``"5-24"``, or
+    ``"halfcheetah 5-8, 10-26; hopper 5-24"`` from a table).
+    """
 
     path: Path
     name: str
@@ -60,7 +69,7 @@ class AnalysisPlan:
     preset: str
     method: str
     tasks: tuple[str, ...]
-    demonstrators: tuple[int, ...]
+    demonstrators: PerTask
     demonstrators_text: str
     test: str
     alpha: float
@@ -73,10 +82,32 @@ class AnalysisPlan:
     def margin(self, metric: str) -> float | None:
         return dict(self.margins).get(metric)
 
+    def demonstrators_of(self, task: str) -> tuple[int, ...]:
+        """The demonstrator seeds whose rows count on ``task`` (one of ``tasks``)."""
+        return dict(self.demonstrators)[task]
+
 
 def _require(ok: bool, path: Path, message: str) -> None:
     if not ok:
         raise GenilError(f"analysis plan {path}: {message}")
+
+
+def _demonstrators(value: object, tasks: tuple[str, ...], path: Path) -> tuple[PerTask, str]:
+    """The plan's ``demonstrators`` (a string for all tasks, or a table task -> string) per task; its report text."""
+    where = f"analysis plan {path}"
+    if isinstance(value, str):
+        seeds = parse_demonstrators(value, where)
+        return tuple((task, seeds) for task in tasks), value
+    _require(isinstance(value, dict), path, f"demonstrators must be a string like \"5-24\" or a [demonstrators] table "
+             f"of one such string per task, got {value!r}")
+    _require(set(value) == set(tasks), path,
+             f"the [demonstrators] table must name exactly the plan's tasks {list(tasks)}; missing "
+             f"{sorted(set(tasks) - set(value))}, extra {sorted(set(value) - set(tasks))}: give each task one string "
+             "like \"5-24\"")
+    _require(all(isinstance(text, str) for text in value.values()), path,
+             "every entry of the [demonstrators] table must be a string like \"5-24\"")
+    per_task = tuple((task, parse_demonstrators(value[task], f"{where}, demonstrators.{task}")) for task in tasks)
+    return per_task, "; ".join(f"{task} {value[task]}" for task in tasks)
 
 
 def load_plan(path: Path) -> AnalysisPlan:
@@ -109,10 +140,10 @@ def load_plan(path: Path) -> AnalysisPlan:
     _require(bool(comparisons), path, "no [[comparisons]]; name at least one")
     _require(str(raw["report"]).endswith(".md") and "/" not in str(raw["report"]), path,
              "report must be a file name ending in .md (written beside the results table)")
+    tasks = tuple(raw["tasks"])
     return AnalysisPlan(path, str(raw["name"]), str(raw.get("description", "")), str(raw["preset"]), str(raw["method"]),
-                        tuple(raw["tasks"]), parse_demonstrators(str(raw["demonstrators"]), f"analysis plan {path}"),
-                        str(raw["demonstrators"]), raw["test"], float(raw["alpha"]), raw["family"],
-                        int(raw["min_demonstrators"]), str(raw["report"]),
+                        tasks, *_demonstrators(raw["demonstrators"], tasks, path), raw["test"], float(raw["alpha"]),
+                        raw["family"], int(raw["min_demonstrators"]), str(raw["report"]),
                         tuple((k, float(v)) for k, v in margins.items()), tuple(comparisons))
 
 
@@ -127,7 +158,7 @@ def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, lis
         for metric in metrics:
             try:
                 chosen, _, extra = comparison_rows(results_dir, plan.preset, plan.method, other, metric,
-                                                   tasks=plan.tasks, demonstrators=plan.demonstrators)
+                                                   tasks=plan.tasks, demonstrators=dict(plan.demonstrators))
             except DataError as error:
                 raise DataError(f"plan {plan.path} ({other} / {metric}): {error} (the plan file says how)") from None
             result = compare_paired(unit_means(chosen), a=plan.method, b=other, alpha=plan.alpha,

@@ -27,7 +27,7 @@ Statistical units:
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -218,31 +218,59 @@ def comparison_paths(results_dir: Path, preset: str, a: str, b: str, metric: str
     return stem.with_suffix(".md"), stem.with_suffix(".csv")
 
 
+def _from_demonstrators(rows: pd.DataFrame, demonstrators: Sequence[int] | Mapping[str, Sequence[int]],
+                        what: str) -> tuple[pd.DataFrame, list[str]]:
+    """The ``rows`` from ``demonstrators`` (one list for every task, or task -> list) and a note per task left empty.
+
+    A task a mapping does not name keeps no rows. Nothing left at all is a
+    :class:`DataError` naming the demonstrators asked for and those ``rows`` have.
+    """
+    def of(task: str) -> str:
+        return join_sorted(rows.loc[rows["task"] == task, "demonstrator"].astype(int))
+
+    if isinstance(demonstrators, Mapping):
+        wanted = {task: list(seeds) for task, seeds in demonstrators.items()}
+        asked = "; ".join(f"{task} {join_sorted(seeds)}" for task, seeds in wanted.items())
+        present = "; ".join(f"{task} {of(task)}" for task in order_tasks(set(rows["task"])))
+    else:
+        wanted = dict.fromkeys(set(rows["task"]), list(demonstrators))
+        asked, present = join_sorted(demonstrators), join_sorted(rows["demonstrator"].astype(int))
+    keep = pd.Series(False, index=rows.index)
+    for task, seeds in wanted.items():
+        keep |= rows["task"].eq(task) & rows["demonstrator"].isin(seeds)
+    kept = rows[keep]
+    if kept.empty:
+        raise DataError(f"no {what} come from demonstrators {asked}; the table has demonstrators {present}: "
+                        "run those demonstrators first")
+    emptied = order_tasks(set(rows["task"]) - set(kept["task"]))
+    return kept, [f"left out (no rows from its demonstrators): {task} (demonstrators "
+                  f"{join_sorted(wanted.get(task, []))} asked for, {of(task)} in the table)" for task in emptied]
+
+
 def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str, *,
                     tasks: Sequence[str] | None = None,
-                    demonstrators: Sequence[int] | None = None) -> tuple[pd.DataFrame, list[str], list[str]]:
+                    demonstrators: Sequence[int] | Mapping[str, Sequence[int]] | None = None,
+                    ) -> tuple[pd.DataFrame, list[str], list[str]]:
     """The rows of ``metric`` for ``a`` and ``b`` on their common tasks (registry order), and the notes on what was left out.
 
     Values that are undefined (NaN, e.g. ``spearman_above_good`` with fewer
     than 3 trajectories above the good demo) and tasks where only one of the
     two methods has runs are left out and named in the notes; ``tasks`` and
-    ``demonstrators`` (None: all) restrict the rows. No task in common, or a
-    method or demonstrator without any rows, is a :class:`DataError` listing what exists.
+    ``demonstrators`` (None: all; a sequence: the same for every task; a
+    mapping task -> sequence: each task its own) restrict the rows, and a task
+    with no rows from its demonstrators is named in the notes. No task in common,
+    or a method or demonstrators without any rows, is a :class:`DataError` listing what exists.
     """
     rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks)
+    notes = []
     if demonstrators is not None:
-        kept = rows[rows["demonstrator"].isin(demonstrators)]
-        if kept.empty:
-            raise DataError(f"no {metric!r} rows of {a!r} or {b!r} in preset {preset!r} come from demonstrators "
-                            f"{join_sorted(demonstrators)}; the table has demonstrators "
-                            f"{join_sorted(rows['demonstrator'].astype(int))}: run those demonstrators first")
-        rows = kept
+        rows, notes = _from_demonstrators(rows, demonstrators, f"{metric!r} rows of {a!r} or {b!r} in preset {preset!r}")
     # An undefined value (e.g. a correlation over < 3 trajectories) is no score: leave it out, say so.
     undefined = rows[~np.isfinite(rows["value"].to_numpy(np.float64))]
     rows = rows.drop(undefined.index)
     left_out = sorted({f"{t}/{m} seed {s}" for t, m, s in zip(undefined["task"], undefined["method"],
                                                              undefined["seed"].astype(int), strict=True)}, key=natural_key)
-    notes = [f"left out as undefined (NaN): {', '.join(left_out)}"] if left_out else []
+    notes += [f"left out as undefined (NaN): {', '.join(left_out)}"] if left_out else []
     per_method = {m: set(rows.loc[rows["method"] == m, "task"]) for m in (a, b)}
     common = order_tasks(per_method[a] & per_method[b])
     if not common:
