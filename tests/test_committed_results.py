@@ -99,7 +99,7 @@ def test_readme_quotes_the_planner(b, metric, capsys, monkeypatch):
 
 def test_the_confirmatory_plan_is_separate_from_the_pilot():
     pilot = load_plan(ROOT / "results" / PRESET / "analysis.toml")
-    confirmatory = load_plan(ROOT / "results" / PRESET / "analysis_confirmatory.toml")
+    confirmatory = load_plan(ROOT / "results" / "confirmatory" / PRESET / "analysis.toml")
     runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
     assert confirmatory.tasks == pilot.tasks
     for task in pilot.tasks:
