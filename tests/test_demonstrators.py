@@ -143,6 +143,7 @@ def test_demos_command_reports_every_demonstrator(halfcheetah_demos, halfcheetah
         assert len(table[table["demonstrator"] == d]) == len(demo_set.trajectories)
     report = (tmp_path / "smoke" / "demonstrators.md").read_text()
     assert report.count("| halfcheetah |") == 2
+    assert f"--results-dir {tmp_path} --task ...` from `{tmp_path / 'smoke' / 'demonstrators.parquet'}`" in report
     assert figures.main(["demonstrators", "--preset", "smoke", "--results-dir", str(tmp_path),
                          "--out", str(tmp_path / "figures")]) == 0
     assert (tmp_path / "figures" / "demonstrators_halfcheetah.png").stat().st_size > 10_000
