@@ -58,7 +58,7 @@ def test_every_task_run_has_one_default_run_per_planned_demonstrator_and_method(
         for method in SIX_METHODS:
             cell = runs[(runs["task"] == task) & (runs["method"] == method)]
             assert sorted(cell["demonstrator"].unique()) == list(plan.demonstrators_of(task)), (task, method)
-            stages = {"policy"} if method == "bc" else {"extrapolation", "policy"}
+            stages = {"policy"} if method in ("bc", "oracle") else {"extrapolation", "policy"}  # they learn no reward
             assert set(cell["stage"]) >= stages, (task, method, set(cell["stage"]))
 
 
