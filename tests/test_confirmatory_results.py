@@ -1,8 +1,9 @@
 """The confirmatory run's committed rows (``results/confirmatory/small``) keep to its pre-specified plan.
 
 The plan (``analysis.toml`` there) was committed before any of these rows
-existed. A task's rows are committed once all its cells are complete, so every
-task in the table must have every planned cell; a task not yet run has no rows.
+existed. A task's run rows are committed once all its cells are complete, so
+every task in the runs table has every planned cell; a task not yet run has
+no run rows, and its demonstrators may still be being trained.
 """
 
 from pathlib import Path
@@ -46,9 +47,13 @@ def test_planned_demonstrators_are_the_first_twenty_that_pass_their_checks(plan,
         passing = sorted(mine.loc[mine["ordered"] & mine["room_ok"], "demonstrator"].astype(int))
         failed = sorted(mine.loc[~(mine["ordered"] & mine["room_ok"]), "demonstrator"].astype(int))
         seeds = plan.demonstrators_of(task)
-        assert tuple(passing[:20]) == seeds, (task, passing, seeds)
-        assert sorted(mine["demonstrator"].astype(int)) == list(range(5, max(seeds) + 1)), "every seed tried is reported"
-        assert all(f < max(seeds) for f in failed)
+        tried = sorted(mine["demonstrator"].astype(int))
+        assert tried == list(range(5, max(tried) + 1)), f"{task}: every seed tried from 5 on is reported"
+        if task in set(runs["task"]):
+            assert tuple(passing[:20]) == seeds, (task, passing, seeds)
+        else:  # still being trained: the passing ones so far begin the plan's list
+            assert tuple(passing[:20]) == seeds[:len(passing[:20])], (task, passing, seeds)
+        assert all(f < max(seeds) for f in failed), f"{task}: a failed demonstrator is replaced by a later seed"
 
 
 def test_every_task_run_has_one_default_run_per_planned_demonstrator_and_method(plan, runs):

@@ -36,3 +36,31 @@ def test_settings_run_and_the_summary_is_the_tables_unit_means(halfcheetah_demos
     assert len(nets) == 3
     for net in nets[1:]:
         assert all(torch.equal(net[k], nets[0][k]) for k in nets[0])
+
+
+TUNING_CANDIDATES = ("fast-307k", "demonstrator-ppo-246k", "demonstrator-ppo-246k-scaled", "demonstrator-ppo-369k-scaled")
+CHOSEN = "demonstrator-ppo-246k-scaled"
+
+
+def test_the_small_hopper_policy_stage_is_the_setting_its_tuning_rows_choose():
+    """The rule, fixed before the rows: the cheapest candidate whose oracle IQM normalised score over demonstrators
+    0-4 is >= 2.0; between equally cheap ones, the higher IQM (committed rows in results/small/policy_settings)."""
+    from pathlib import Path
+
+    from genil.configuration.config import preset, resolve_config
+    from genil.estimators.stats import iqm
+
+    assert preset("small", "hopper").policy == resolve_config("small", "hopper", policy_settings.SETTINGS[CHOSEN]).policy
+    root = Path(__file__).resolve().parent.parent / "results" / "small" / "policy_settings"
+    runs = load_runs(root, "small", variant=None)
+    oracle = runs[(runs["task"] == "hopper") & (runs["method"] == "oracle") & (runs["stage"] == "policy")
+                  & (runs["metric"] == "normalized_score")]
+    scores, steps = {}, {}
+    for setting in TUNING_CANDIDATES:
+        units = unit_means(oracle[oracle["variant"] == policy_settings.label(setting)])
+        assert sorted(units["demonstrator"]) == [0, 1, 2, 3, 4], setting
+        scores[setting] = float(iqm(units["value"]))
+        steps[setting] = resolve_config("small", "hopper", policy_settings.SETTINGS[setting]).policy.timesteps
+    passing = [s for s in TUNING_CANDIDATES if scores[s] >= 2.0]
+    cheapest = [s for s in passing if steps[s] == min(steps[p] for p in passing)]
+    assert CHOSEN == max(cheapest, key=scores.get), (scores, steps)

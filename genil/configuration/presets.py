@@ -74,11 +74,17 @@ def _small(task: Task) -> dict[str, Any]:
             snippets=dict(n_pairs=3000, min_length=10, max_length=30) if task.name == "hopper"
             else dict(n_pairs=3000, min_length=50, max_length=100),
             reward=dict(epochs=3),
-            # ~102k PPO steps on the learned reward, 1024 per update as 4 envs x 256 (~2.5x the env-steps/s
-            # of one env; under a minute per policy); one policy per learned reward (seeds give the spread).
-            # Observations normalised for the policy (measured: higher true return for GenIL and the oracle).
+            # One policy per learned reward (seeds give the spread), observations normalised for the policy
+            # (measured: higher true return for GenIL and the oracle). HalfCheetah: ~102k PPO steps, 1024 per
+            # update as 4 envs x 256 with quick settings (under a minute per policy). Hopper: those settings stay
+            # near the bad demo even at 307k steps, so it gets the demonstrators' PPO (4 envs x 512) for 120
+            # updates (246k steps, 2x the good demo's) with the true reward scaled as the demonstrators saw it;
+            # chosen with `python -m ablations.policy_settings` on demonstrators 0-4 (results/small/policy_settings).
             policy=dict(updates=100, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
-                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256, backend=_MUJOCO_POLICY_BACKEND)),
+                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256, backend=_MUJOCO_POLICY_BACKEND))
+            if task.name != "hopper" else
+            dict(updates=120, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
+                 scale_true_reward=True, ppo=dict(n_steps=512, backend=_MUJOCO_POLICY_BACKEND)),
         )
     return dict(
         # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
