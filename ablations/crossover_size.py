@@ -41,10 +41,10 @@ METRIC = "return_mean"
 
 
 def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], preset: str,
-          overrides: Sequence[str] = ()) -> list[RunSpec]:
+          overrides: Sequence[str] = (), demo_seeds: Sequence[int] | None = None) -> list[RunSpec]:
     """GenIL cells of the grid: per step the override ``genetic.crossover_step=K`` plus ``overrides`` (given to
     every step; together they are the rows' variant label; :func:`per_seed` reads K from the runs' parameter
-    column)."""
+    column). ``demo_seeds``: demonstrators crossed with ``seeds`` (None: seed s on demonstrator s mod n)."""
     from genil.pipeline.grid import (
         expand,  # here, not at the top: Figure 4 imports this module and must not import torch
     )
@@ -52,7 +52,7 @@ def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], pres
     cells: list[RunSpec] = []
     for step in steps:
         changes = [f"{FIELD}={step}", *overrides]
-        cells += expand(tasks, [METHOD], seeds, preset, changes, variant_label(changes))
+        cells += expand(tasks, [METHOD], seeds, preset, changes, variant_label(changes), demo_seeds=demo_seeds)
     return cells
 
 
@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_tasks(parser, default=["halfcheetah"])
     parser.add_argument("--steps", nargs="+", type=int, default=list(DEFAULT_STEPS), help="crossover step sizes K")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--demo-seeds", nargs="+", type=int, default=None,
+                        help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
+                             "s mod demos.n_demonstrators)")
     add_stage(parser, "all")  # Figure 4 needs the policy stage
     parser.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
     add_overrides(parser, "another config override for every step, e.g. --set policy.n_models=3 (repeatable)")
@@ -103,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))
-        cells = specs(args.tasks, args.steps, args.seeds, args.preset, args.overrides)
+        cells = specs(args.tasks, args.steps, args.seeds, args.preset, args.overrides, args.demo_seeds)
         options = GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir or default_cache(),
                               torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet)
         run_grid(cells, options, jobs=args.jobs)

@@ -15,7 +15,8 @@ the reward-learning config and the seed), so what differs is PPO on it:
 * ``demonstrator-ppo-<N>k``: the demonstrators' PPO (SB3's defaults, 4 envs x
   512 steps per update) for N thousand steps, observations normalised; with
   ``-scaled`` the oracle's true reward is scaled as ``VecNormalize`` scales it
-  (``policy.scale_true_reward``), as the demonstrators were trained.
+  (``policy.scale_true_reward``), as the demonstrators were trained. These
+  four ran the policy stage on ``ppo.backend=numpy``.
 
 Each setting states every field it compares, not only its change from the
 preset, so its rows keep their meaning when a preset's default changes. Rows
@@ -61,16 +62,18 @@ _DEMONSTRATOR_PPO = ("policy.n_envs=4", "policy.ppo.n_steps=512", "policy.ppo.ga
 _FAST_PPO = ("policy.n_envs=4", "policy.ppo.n_steps=256", "policy.ppo.gamma=0.98", "policy.ppo.gae_lambda=0.92",
              "policy.ppo.log_std_init=-1.0")
 _OBS_NORM = ("policy.normalize_observations=true", "policy.reward_scaling=return_std")
+_NUMPY = "policy.ppo.backend=numpy"  # the candidates below were measured with it
 SETTINGS: dict[str, tuple[str, ...]] = {
     "obs-norm": _OBS_NORM,
     "no-obs-norm": ("policy.normalize_observations=false", "policy.reward_scaling=return_std"),
     "step-std-clip": ("policy.normalize_observations=false", "policy.reward_scaling=step_std_clip"),
-    "fast-307k": (*_FAST_PPO, "policy.updates=300", *_OBS_NORM, "policy.scale_true_reward=false"),
-    "demonstrator-ppo-246k": (*_DEMONSTRATOR_PPO, "policy.updates=120", *_OBS_NORM, "policy.scale_true_reward=false"),
+    "fast-307k": (*_FAST_PPO, "policy.updates=300", *_OBS_NORM, "policy.scale_true_reward=false", _NUMPY),
+    "demonstrator-ppo-246k": (*_DEMONSTRATOR_PPO, "policy.updates=120", *_OBS_NORM, "policy.scale_true_reward=false",
+                              _NUMPY),
     "demonstrator-ppo-246k-scaled": (*_DEMONSTRATOR_PPO, "policy.updates=120", *_OBS_NORM,
-                                     "policy.scale_true_reward=true"),
+                                     "policy.scale_true_reward=true", _NUMPY),
     "demonstrator-ppo-369k-scaled": (*_DEMONSTRATOR_PPO, "policy.updates=180", *_OBS_NORM,
-                                     "policy.scale_true_reward=true"),
+                                     "policy.scale_true_reward=true", _NUMPY),
 }
 DEFAULT_SETTINGS = ("obs-norm", "no-obs-norm", "step-std-clip")
 LEARNED_REWARD_ONLY = {"step-std-clip"}

@@ -21,6 +21,9 @@ paired difference (numpy - SB3, same seed) with its 95 % t-interval, and the
 SB3 arm over all its demonstrators.
 
 Run: ``python benchmarks/ppo_parity.py`` (writes the report; exit 1 when parity fails).
+
+Hopper failed the criterion on its first 5 seeds; what follows, also fixed before any of its rows, is
+:data:`FOLLOW_UP`.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ SB3_TABLE = ROOT / "results" / "confirmatory" / "small" / "demonstrators.parquet
 NUMPY_TABLE = ROOT / "benchmarks" / "ppo_parity" / "small" / "demonstrators.parquet"
 REPORT = ROOT / "benchmarks" / "ppo_parity.md"
 TASKS = ("halfcheetah", "hopper")
+FOLLOW_UP = ("Hopper failed on seeds 5-9 (two of its five numpy demonstrators stalled near a return of 900). "
+             "Fixed before any further row: a second sample, numpy on Hopper seeds 10-19 against the SB3 "
+             "demonstrators of the same seeds, must pass the same criterion on its own and on all 15 seeds "
+             "together before Hopper's policy stage may use numpy; this report keeps the first sample's verdict.")
 POINTS = {"25 % (update 60)": 60, "50 % (update 120)": 120, "100 % (update 240)": 240}
 
 
@@ -85,7 +92,8 @@ def task_lines(task: str) -> tuple[list[list[str]], bool]:
     return lines, passed
 
 
-def main() -> int:
+def report() -> tuple[str, dict[str, bool]]:
+    """The report's Markdown and, per task, whether parity holds."""
     lines, verdicts = [], {}
     for task in TASKS:
         task_rows, verdicts[task] = task_lines(task)
@@ -104,11 +112,17 @@ def main() -> int:
         f"({', '.join(f'{t}: {n[t]}' for t in TASKS)} demonstrators). Criterion (fixed before the numpy arm ran): "
         "at every point, numpy's mean lies inside the 95 % t-interval of SB3's mean over the same seeds.",
         "",
-        f"**Verdict: {verdict}.**",
+        f"**Verdict: {verdict}.** A task without parity keeps SB3's update in its policy stage "
+        "(`genil/configuration/presets.py`). " + FOLLOW_UP,
         "",
         markdown_table(header, lines, "llrrrlr"),
         "",
     ])
+    return text, verdicts
+
+
+def main() -> int:
+    text, verdicts = report()
     write_text(REPORT, text)
     print(text)
     return 0 if all(verdicts.values()) else 1

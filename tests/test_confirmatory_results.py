@@ -19,6 +19,7 @@ RESULTS = ROOT / "results" / "confirmatory"
 PRESET = "small"
 SIX_METHODS = ("genil", "trex", "drex", "bc", "oracle", "random_reward")
 PILOT_DEMONSTRATORS = range(5)
+CROSSOVER_VARIANTS = tuple(f"genetic.crossover_step={k}" for k in (1, 3, 9, 27))
 
 
 @pytest.fixture(scope="module")
@@ -58,13 +59,25 @@ def test_planned_demonstrators_are_the_first_twenty_that_pass_their_checks(plan,
 
 def test_every_task_run_has_one_default_run_per_planned_demonstrator_and_method(plan, runs):
     assert len(runs), "the confirmatory table has rows"
-    assert (runs["variant"] == "default").all() and (runs["seed"] == 0).all() and (runs["preset"] == PRESET).all()
+    assert (runs["seed"] == 0).all() and (runs["preset"] == PRESET).all()
+    assert set(runs["variant"]) <= {"default", *CROSSOVER_VARIANTS}
+    default = runs[runs["variant"] == "default"]
     for task in sorted(set(runs["task"])):
         for method in SIX_METHODS:
-            cell = runs[(runs["task"] == task) & (runs["method"] == method)]
+            cell = default[(default["task"] == task) & (default["method"] == method)]
             assert sorted(cell["demonstrator"].unique()) == list(plan.demonstrators_of(task)), (task, method)
             stages = {"policy"} if method in ("bc", "oracle") else {"extrapolation", "policy"}  # they learn no reward
             assert set(cell["stage"]) >= stages, (task, method, set(cell["stage"]))
+
+
+def test_the_crossover_ablation_has_every_step_on_every_planned_halfcheetah_demonstrator(plan, runs):
+    ablation = runs[runs["variant"].isin(CROSSOVER_VARIANTS)]
+    if ablation.empty:
+        pytest.skip("the crossover ablation on the confirmatory demonstrators has not run yet")
+    assert set(ablation["task"]) == {"halfcheetah"} and set(ablation["method"]) == {"genil"}
+    for variant in CROSSOVER_VARIANTS:
+        steps = ablation[ablation["variant"] == variant]
+        assert sorted(steps["demonstrator"].unique()) == list(plan.demonstrators_of("halfcheetah")), variant
 
 
 def test_every_ppo_model_of_the_confirmatory_run_has_its_training_curve(runs):

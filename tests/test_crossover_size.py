@@ -29,6 +29,13 @@ def test_default_is_the_smoke_grid() -> None:
     assert {c.config().genetic.crossover_step for c in cells} == {1, 3, 9, 27}
 
 
+def test_demonstrator_seeds_are_crossed_with_the_seeds() -> None:
+    args = crossover_size.build_parser().parse_args(["--steps", "1", "27", "--seeds", "0", "--demo-seeds", "5", "7"])
+    cells = crossover_size.specs(args.tasks, args.steps, args.seeds, args.preset, demo_seeds=args.demo_seeds)
+    assert sorted((c.config().genetic.crossover_step, c.demonstrator, c.seed) for c in cells) == [
+        (1, 5, 0), (1, 7, 0), (27, 5, 0), (27, 7, 0)]
+
+
 def test_rows_and_figure(smoke_results) -> None:
     runs = pd.read_parquet(smoke_results.results_dir / "smoke" / "runs.parquet")
     variants = runs[runs["variant"].str.startswith("genetic.crossover_step=")]

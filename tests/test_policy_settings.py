@@ -50,7 +50,10 @@ def test_the_small_hopper_policy_stage_is_the_setting_its_tuning_rows_choose():
     from genil.configuration.config import preset, resolve_config
     from genil.estimators.stats import iqm
 
-    assert preset("small", "hopper").policy == resolve_config("small", "hopper", policy_settings.SETTINGS[CHOSEN]).policy
+    # The candidates ran on the numpy backend; Hopper's policy stage keeps SB3's update (benchmarks/ppo_parity.md).
+    chosen = [o for o in policy_settings.SETTINGS[CHOSEN] if not o.startswith("policy.ppo.backend=")]
+    tuned = resolve_config("small", "hopper", [*chosen, "policy.ppo.backend=sb3"]).policy
+    assert preset("small", "hopper").policy == tuned
     root = Path(__file__).resolve().parent.parent / "results" / "small" / "policy_settings"
     runs = load_runs(root, "small", variant=None)
     oracle = runs[(runs["task"] == "hopper") & (runs["method"] == "oracle") & (runs["stage"] == "policy")

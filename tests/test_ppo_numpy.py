@@ -200,5 +200,5 @@ def test_the_backend_is_part_of_the_run_key(tmp_path):
     def key(*overrides: str) -> str:
         return resolve_run(RunSpec("hopper", "genil", 0, "smoke", overrides), tmp_path).key
 
-    assert preset("smoke", "hopper").policy.ppo.backend == "numpy"
-    assert key("policy.ppo.backend=sb3") != key("policy.ppo.backend=numpy") == key()
+    assert preset("smoke", "hopper").policy.ppo.backend == "sb3"  # Hopper's policy stage keeps SB3 (parity report)
+    assert key("policy.ppo.backend=numpy") != key("policy.ppo.backend=sb3") == key()

@@ -3,6 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
 import genil.pipeline.rl as rl
@@ -165,10 +166,13 @@ def test_unknown_reward_scaling_is_refused():
         dataclasses.replace(preset("smoke", "hopper").policy, reward_scaling="zscore")
 
 
-def test_ppo_rollout_is_relabelled_with_the_learned_reward(monkeypatch):
+@pytest.mark.parametrize("backend", ["sb3", "numpy"])
+def test_ppo_rollout_is_relabelled_with_the_learned_reward(monkeypatch, backend):
     """After a rollout, the buffer holds learned rewards and returns/advantages recomputed from them."""
     task = get_task("hopper")
-    config = dataclasses.replace(preset("smoke", "hopper").policy, reward_scaling="none", control_cost_weight=0.0)
+    config = preset("smoke", "hopper").policy
+    config = dataclasses.replace(config, reward_scaling="none", control_cost_weight=0.0,
+                                 ppo=dataclasses.replace(config.ppo, backend=backend))
     model = RewardModel("mlp", task.observation_shape, None, RewardConfig(hidden_size=8))
     seen = {}
 
@@ -251,13 +255,19 @@ def test_the_reward_fn_given_to_ppo_is_the_ensemble_mean(ensemble_size):
     wrapped.close()
 
 
-def _normalised_config(**changes):
-    return dataclasses.replace(preset("smoke", "hopper").policy, updates=2, normalize_observations=True, **changes)
+def _normalised_config(backend: str = "sb3", **changes):
+    config = preset("smoke", "hopper").policy
+    return dataclasses.replace(config, updates=2, normalize_observations=True,
+                               ppo=dataclasses.replace(config.ppo, backend=backend), **changes)
 
 
-def test_observation_normalisation_is_outside_the_reward_wrapper():
+BACKENDS = {"sb3": PPO, "numpy": NumpyPPO}
+
+
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_observation_normalisation_is_outside_the_reward_wrapper(backend):
     """The policy sees VecNormalize's observations; the reward net sees the raw states underneath."""
-    task, config = get_task("hopper"), _normalised_config()
+    task, config = get_task("hopper"), _normalised_config(backend)
     seen = []
 
     def reward_fn(states):
@@ -265,7 +275,7 @@ def test_observation_normalisation_is_outside_the_reward_wrapper():
         return np.zeros(len(states))
 
     trained = rl.train_policy(task, config, seed=0, log=lambda _m: None, reward_fn=reward_fn)
-    assert type(trained.model) is NumpyPPO, "the smoke preset's MuJoCo policy stage runs ppo.backend=numpy"
+    assert type(trained.model) is BACKENDS[backend]
     normalizer = trained.obs_normalizer
     assert isinstance(normalizer, VecNormalize) and isinstance(normalizer.venv, LearnedRewardVecEnv)
     assert normalizer.norm_obs and not normalizer.norm_reward and not normalizer.training
@@ -277,9 +287,10 @@ def test_observation_normalisation_is_outside_the_reward_wrapper():
     assert (gap < 0.05 + 0.2 * np.sqrt(normalizer.obs_rms.var)).all(), gap
 
 
-def test_a_reloaded_model_and_its_statistics_evaluate_like_the_trained_one(tmp_path):
+@pytest.mark.parametrize("backend", list(BACKENDS))
+def test_a_reloaded_model_and_its_statistics_evaluate_like_the_trained_one(tmp_path, backend):
     task = get_task("hopper")
-    trained = rl.train_policy(task, _normalised_config(), seed=1, log=lambda _m: None)
+    trained = rl.train_policy(task, _normalised_config(backend), seed=1, log=lambda _m: None)
     trained.save(tmp_path, 3)
     assert {p.name for p in tmp_path.iterdir()} == {"ppo_3.zip", "vecnormalize_3.pkl", "curve_3.json"}
     loaded = TrainedPolicy.load(tmp_path, 3)

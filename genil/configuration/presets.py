@@ -15,10 +15,12 @@ from genil.infra.errors import ConfigError, unknown_name
 
 # PPO settings that learn quickly on HalfCheetah/Hopper at CPU budgets (smoke and small presets).
 _FAST_MUJOCO_PPO = dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0)
-# The policy stage's PPO on MuJoCo: SB3's, with its minibatch update in NumPy (same algorithm, ~2x the env-steps per
-# CPU-second; parity and throughput in benchmarks/ppo_parity.md). Demonstrators keep SB3's own update, so every
-# demonstrator of a preset, the pilot's and later ones, comes from one trainer.
-_MUJOCO_POLICY_BACKEND = "numpy"
+# The policy stage's PPO on MuJoCo: SB3's, with its minibatch update in NumPy (same algorithm, ~1.8x the env-steps
+# per CPU-second; benchmarks/README.md) where its learning curves matched SB3's (benchmarks/ppo_parity.md:
+# HalfCheetah). On Hopper they did not (2 of 5 numpy demonstrators stalled near 900), so Hopper keeps SB3's update.
+# Demonstrators keep SB3's own update, so every demonstrator of a preset, the pilot's and later ones, comes from one
+# trainer.
+_MUJOCO_POLICY_BACKEND = {"halfcheetah": "numpy", "hopper": "sb3"}
 _ATARI_PPO = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
 
 
@@ -38,7 +40,7 @@ def _smoke(task: Task) -> dict[str, Any]:
             snippets=dict(n_pairs=600, min_length=20, max_length=60),
             reward=dict(epochs=2),
             policy=dict(updates=4, n_envs=1, n_models=2, eval_episodes=2,
-                        ppo=dict(n_steps=256, batch_size=64, n_epochs=2, backend=_MUJOCO_POLICY_BACKEND)),
+                        ppo=dict(n_steps=256, batch_size=64, n_epochs=2, backend=_MUJOCO_POLICY_BACKEND[task.name])),
         )
     return dict(
         demos=dict(
@@ -81,10 +83,10 @@ def _small(task: Task) -> dict[str, Any]:
             # updates (246k steps, 2x the good demo's) with the true reward scaled as the demonstrators saw it;
             # chosen with `python -m ablations.policy_settings` on demonstrators 0-4 (results/small/policy_settings).
             policy=dict(updates=100, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
-                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256, backend=_MUJOCO_POLICY_BACKEND))
+                        ppo=dict(_FAST_MUJOCO_PPO, n_steps=256, backend=_MUJOCO_POLICY_BACKEND[task.name]))
             if task.name != "hopper" else
             dict(updates=120, n_envs=4, n_models=1, eval_episodes=5, normalize_observations=True,
-                 scale_true_reward=True, ppo=dict(n_steps=512, backend=_MUJOCO_POLICY_BACKEND)),
+                 scale_true_reward=True, ppo=dict(n_steps=512, backend=_MUJOCO_POLICY_BACKEND[task.name])),
         )
     return dict(
         # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
@@ -104,7 +106,8 @@ def _paper(task: Task) -> dict[str, Any]:
     if task.domain == "mujoco":
         return dict(
             demos=dict(),  # the dataclass defaults are the paper's MuJoCo settings (baselines PPO + VecNormalize)
-            policy=dict(updates=480, n_models=5, normalize_observations=True, ppo=dict(backend=_MUJOCO_POLICY_BACKEND)),
+            policy=dict(updates=480, n_models=5, normalize_observations=True,
+                        ppo=dict(backend=_MUJOCO_POLICY_BACKEND[task.name])),
         )
     return dict(
         demos=dict(

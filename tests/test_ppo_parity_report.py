@@ -1,0 +1,39 @@
+"""The committed PPO parity report (``benchmarks/ppo_parity.md``) is what its script makes of the committed tables."""
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _parity_module():
+    spec = importlib.util.spec_from_file_location("ppo_parity", ROOT / "benchmarks" / "ppo_parity.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_parity_report_regenerates_and_each_tasks_policy_stage_follows_its_verdict():
+    from genil.configuration.config import preset
+
+    parity = _parity_module()
+    text, verdicts = parity.report()
+    assert text == parity.REPORT.read_text(), "regenerate it: python benchmarks/ppo_parity.py"
+    assert set(verdicts) == set(parity.TASKS)
+    for task, holds in verdicts.items():
+        for name in ("smoke", "small", "paper"):
+            assert preset(name, task).policy.ppo.backend == ("numpy" if holds else "sb3"), (name, task)
+            assert preset(name, task).demos.ppo.backend == "sb3", "demonstrators keep one trainer"
+
+
+def test_both_arms_use_the_same_demonstrator_seeds_and_the_numpy_backend_keys_apart():
+    import pandas as pd
+
+    parity = _parity_module()
+    numpy_arm, sb3_arm = pd.read_parquet(parity.NUMPY_TABLE), pd.read_parquet(parity.SB3_TABLE)
+    for task in parity.TASKS:
+        mine = numpy_arm[numpy_arm["task"] == task]
+        assert len(set(mine["demonstrator"])) >= 5
+        theirs = sb3_arm[(sb3_arm["task"] == task) & sb3_arm["demonstrator"].isin(set(mine["demonstrator"]))]
+        assert set(theirs["demonstrator"]) == set(mine["demonstrator"])
+        assert not set(mine["demos_key"]) & set(theirs["demos_key"]), "backend numpy is in the demonstrator key"
