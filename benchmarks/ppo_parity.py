@@ -3,9 +3,12 @@
 The two arms are demonstrators: the ``small`` MuJoCo demonstrator config (SB3's
 PPO defaults, 4 envs x 512 steps per update, ``VecNormalize``, 240 updates,
 491,520 steps), trained on the true reward with the same demonstrator seeds,
-once with ``demos.ppo.backend=sb3`` (the preset; rows in
-``results/confirmatory/small/demonstrators.parquet``) and once with ``numpy`` (rows in
-``benchmarks/ppo_parity/small/demonstrators.parquet``):
+once with ``demos.ppo.backend=sb3`` (the preset) and once with ``numpy``. Both arms' rows are in
+``benchmarks/ppo_parity/small/demonstrators.parquet``, told apart by their demos key (the backend is in
+it). The SB3 arm is a copy of the confirmatory demonstrators' rows of those seeds, taken when the
+comparison was made: a demonstrator retrained on another CPU is another draw, so the arms stay the
+pairs that were trained on one machine even when the confirmatory table's rows are replaced. The
+numpy arm:
 
     python -m genil demos --task TASK --preset small --demo-seeds 5 6 7 8 9 \\
         --set demos.ppo.backend=numpy --results-dir benchmarks/ppo_parity
@@ -41,21 +44,34 @@ from genil.estimators.nested import t_interval  # noqa: E402
 from genil.infra.store import write_text  # noqa: E402
 from genil.views.reports import fmt, markdown_table  # noqa: E402
 
-SB3_TABLE = ROOT / "results" / "confirmatory" / "small" / "demonstrators.parquet"
-NUMPY_TABLE = ROOT / "benchmarks" / "ppo_parity" / "small" / "demonstrators.parquet"
+CONFIRMATORY_TABLE = ROOT / "results" / "confirmatory" / "small" / "demonstrators.parquet"
+PARITY_TABLE = ROOT / "benchmarks" / "ppo_parity" / "small" / "demonstrators.parquet"
 REPORT = ROOT / "benchmarks" / "ppo_parity.md"
 TASKS = ("halfcheetah", "hopper")
 FOLLOW_UP = ("Hopper failed on seeds 5-9 (two of its five numpy demonstrators stalled near a return of 900). "
              "Fixed before any further row: a second sample, numpy on Hopper seeds 10-19 against the SB3 "
              "demonstrators of the same seeds, must pass the same criterion on its own and on all 15 seeds "
-             "together before Hopper's policy stage may use numpy; this report keeps the first sample's verdict.")
+             "together before Hopper's policy stage may use numpy. The first sample's pairs were trained on an Intel "
+             "Xeon, the second's on an AMD EPYC: each pair on one machine.")
 POINTS = {"25 % (update 60)": 60, "50 % (update 120)": 120, "100 % (update 240)": 240}
 
 
-def curves(table: Path, task: str) -> pd.DataFrame:
-    """demonstrator x checkpoint: the true return of each checkpoint's first episode."""
+def arm_keys(task: str, backend: str, demonstrators) -> set[str]:
+    """The demos keys of ``task``'s ``small`` demonstrators ``demonstrators`` trained with PPO ``backend``."""
+    from genil.configuration.config import resolve_config
+    from genil.core.tasks import get_task
+    from genil.pipeline.demos import demos_key
+
+    config = resolve_config("small", task, [f"demos.ppo.backend={backend}"]).demos
+    return {demos_key(get_task(task), config, int(d)) for d in demonstrators}
+
+
+def curves(table: Path, task: str, backend: str | None = None) -> pd.DataFrame:
+    """demonstrator x checkpoint: the true return of each checkpoint's first episode (``backend``: that arm only)."""
     rows = pd.read_parquet(table)
     rows = rows[(rows["task"] == task) & (rows["episode"] == 0)]
+    if backend is not None:
+        rows = rows[rows["demos_key"].isin(arm_keys(task, backend, rows["demonstrator"].unique()))]
     return rows.pivot_table(index="demonstrator", columns="checkpoint", values="true_return", aggfunc="first")
 
 
@@ -69,53 +85,78 @@ def _point(curve: pd.DataFrame, checkpoint: int | None) -> pd.Series:
     return curve.mean(axis=1) if checkpoint is None else curve[checkpoint]
 
 
-def task_lines(task: str) -> tuple[list[list[str]], bool]:
-    """The report's rows for one task and whether every point passes."""
-    numpy_arm, sb3_all = curves(NUMPY_TABLE, task), curves(SB3_TABLE, task)
-    seeds = sorted(set(numpy_arm.index) & set(sb3_all.index))
-    if len(seeds) < 5 or len(seeds) < len(numpy_arm):
-        raise SystemExit(f"error: {task}: the numpy arm's demonstrators {list(numpy_arm.index)} need SB3 rows in "
-                         f"{SB3_TABLE} (found {list(sb3_all.index)}); run `python -m genil demos` for them first")
+FIRST_SAMPLE = tuple(range(5, 10))
+SECOND_SAMPLE = {"hopper": tuple(range(10, 20))}
+"""The follow-up's seeds, per task that failed the first sample."""
+
+
+def sample_lines(task: str, sample: str, seeds: list[int], numpy_arm: pd.DataFrame, sb3_arm: pd.DataFrame,
+                 sb3_all: pd.DataFrame) -> tuple[list[list[str]], bool]:
+    """The report's rows for one task on demonstrator ``seeds`` and whether every point passes."""
     lines, passed = [], True
     for label, checkpoint in [*POINTS.items(), ("mean over all checkpoints", None)]:
-        fast, sb3 = _point(numpy_arm.loc[seeds], checkpoint), _point(sb3_all.loc[seeds], checkpoint)
+        fast, sb3 = _point(numpy_arm.loc[seeds], checkpoint), _point(sb3_arm.loc[seeds], checkpoint)
         low, high = mean_ci(sb3.to_numpy())
         diff_low, diff_high = mean_ci((fast - sb3).to_numpy())
         inside = bool(low <= fast.mean() <= high)
         passed &= inside
         everyone = _point(sb3_all, checkpoint)
         all_low, all_high = mean_ci(everyone.to_numpy())
-        lines.append([task, label, f"{fmt(sb3.mean(), 1)} [{fmt(low, 1)}, {fmt(high, 1)}]", fmt(fast.mean(), 1),
+        lines.append([task, sample, label, f"{fmt(sb3.mean(), 1)} [{fmt(low, 1)}, {fmt(high, 1)}]", fmt(fast.mean(), 1),
                       f"{fmt((fast - sb3).mean(), 1)} [{fmt(diff_low, 1)}, {fmt(diff_high, 1)}]",
                       "inside" if inside else "**outside**",
                       f"{fmt(everyone.mean(), 1)} [{fmt(all_low, 1)}, {fmt(all_high, 1)}] (n={len(everyone)})"])
     return lines, passed
 
 
+def task_lines(task: str) -> tuple[list[list[str]], bool, str]:
+    """The report's rows for one task, whether parity holds, and how it was decided."""
+    numpy_arm, sb3_arm = curves(PARITY_TABLE, task, "numpy"), curves(PARITY_TABLE, task, "sb3")
+    sb3_all = curves(CONFIRMATORY_TABLE, task)
+    paired = sorted(set(numpy_arm.index) & set(sb3_arm.index))
+    if set(paired) != set(numpy_arm.index) or not set(FIRST_SAMPLE) <= set(paired):
+        raise SystemExit(f"error: {task}: the numpy arm's demonstrators {list(numpy_arm.index)} need SB3 rows in "
+                         f"{PARITY_TABLE} (found {list(sb3_arm.index)}); copy those of the same machine's "
+                         "confirmatory demonstrators there first")
+    seeds = [d for d in paired if d in FIRST_SAMPLE]
+    lines, first = sample_lines(task, f"first ({seeds[0]}-{seeds[-1]})", seeds, numpy_arm, sb3_arm, sb3_all)
+    if first or task not in SECOND_SAMPLE:
+        return lines, first, "first sample"
+    second = [d for d in paired if d in SECOND_SAMPLE[task]]
+    if second != list(SECOND_SAMPLE[task]):
+        return lines, False, "first sample failed; second sample not run"
+    more, alone = sample_lines(task, f"second ({second[0]}-{second[-1]})", second, numpy_arm, sb3_arm, sb3_all)
+    together = [*seeds, *second]
+    pooled, both = sample_lines(task, f"both ({together[0]}-{together[-1]})", together, numpy_arm, sb3_arm, sb3_all)
+    verdict = (f"first sample failed; second sample {'passed' if alone else 'failed'}, both samples together "
+               f"{'passed' if both else 'failed'}")
+    return lines + more + pooled, alone and both, verdict
+
+
 def report() -> tuple[str, dict[str, bool]]:
     """The report's Markdown and, per task, whether parity holds."""
-    lines, verdicts = [], {}
+    lines, verdicts, how = [], {}, {}
     for task in TASKS:
-        task_rows, verdicts[task] = task_lines(task)
+        task_rows, verdicts[task], how[task] = task_lines(task)
         lines += task_rows
-    n = {task: len(curves(NUMPY_TABLE, task)) for task in TASKS}
-    header = ["task", "point of the budget", "sb3: mean [95 % CI]", "numpy: mean", "numpy - sb3, paired [95 % CI]",
-              "numpy mean in sb3's CI", "sb3, all its demonstrators: mean [95 % CI]"]
-    verdict = " and ".join(f"{t}: {'parity' if ok else 'NO parity'}" for t, ok in verdicts.items())
+    header = ["task", "sample (demonstrator seeds)", "point of the budget", "sb3: mean [95 % CI]", "numpy: mean",
+              "numpy - sb3, paired [95 % CI]", "numpy mean in sb3's CI", "sb3, all its demonstrators: mean [95 % CI]"]
+    verdict = " and ".join(f"{t}: {'parity' if ok else 'NO parity'} ({how[t]})" for t, ok in verdicts.items())
     text = "\n".join([
         "# PPO backend parity: `numpy` against SB3",
         "",
-        "Regenerated by `python benchmarks/ppo_parity.py` from `results/confirmatory/small/demonstrators.parquet` (sb3) and "
-        "`benchmarks/ppo_parity/small/demonstrators.parquet` (numpy); do not edit by hand. True return of one "
+        "Regenerated by `python benchmarks/ppo_parity.py` from `benchmarks/ppo_parity/small/demonstrators.parquet` "
+        "(both arms, each pair trained on one machine) and `results/confirmatory/small/demonstrators.parquet` "
+        "(the last column); do not edit by hand. True return of one "
         "stochastic-policy episode per checkpoint of the `small` MuJoCo demonstrator config (SB3's PPO defaults, "
-        "4 envs × 512 steps per update, `VecNormalize`, 491,520 steps), the same demonstrator seeds in both arms "
-        f"({', '.join(f'{t}: {n[t]}' for t in TASKS)} demonstrators). Criterion (fixed before the numpy arm ran): "
-        "at every point, numpy's mean lies inside the 95 % t-interval of SB3's mean over the same seeds.",
+        "4 envs × 512 steps per update, `VecNormalize`, 491,520 steps), the same demonstrator seeds in both arms. "
+        "Criterion (fixed before the numpy arm ran): at every point, numpy's mean lies inside the 95 % t-interval "
+        "of SB3's mean over the same seeds.",
         "",
         f"**Verdict: {verdict}.** A task without parity keeps SB3's update in its policy stage "
         "(`genil/configuration/presets.py`). " + FOLLOW_UP,
         "",
-        markdown_table(header, lines, "llrrrlr"),
+        markdown_table(header, lines, "lllrrrlr"),
         "",
     ])
     return text, verdicts

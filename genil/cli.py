@@ -1,4 +1,4 @@
-"""``python -m genil``: demos (and demos import, demos export), run, grid, leaderboard, compare, plan, db.
+"""``python -m genil``: demos (and demos import, export, archive, restore), run, grid, leaderboard, compare, plan, db.
 
 Bad input ends with one ``error:`` line naming the input and the fix, and
 exit status 2; nothing already stored is overwritten.
@@ -15,7 +15,6 @@ from pathlib import Path
 from genil.configuration.arguments import (
     DEFAULT_RESULTS,
     Parser,
-    add_cache_dir,
     add_device,
     add_methods,
     add_overrides,
@@ -29,6 +28,7 @@ from genil.configuration.arguments import (
 )
 from genil.configuration.registry import method_names
 from genil.infra.errors import GenilError
+from genil.pipeline.demos_cli import add_demos
 
 __all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"]
 
@@ -51,83 +51,12 @@ def _unit(parser: argparse.ArgumentParser) -> None:
                              "(demonstrator, seed) run, treating seeds as independent (the old seed-level analysis)")
 
 
-def cmd_demos(args: argparse.Namespace) -> int:
-    import pandas as pd
-
-    from genil.configuration.config import resolve_config
-    from genil.core.tasks import get_task
-    from genil.infra.progress import make_log
-    from genil.infra.provenance import code_version
-    from genil.infra.store import check_writable
-    from genil.pipeline import demonstrators
-    from genil.pipeline.demos import check_order, demos_key, summarise
-    from genil.pipeline.grid import check_unique, make_demo_sets
-
-    if args.task is None:
-        raise GenilError("demos needs --task T (or `demos import --task T --from PATH --name NAME`)")
-    config = resolve_config(args.preset, args.task, args.overrides)
-    seeds = args.demo_seeds if args.demo_seeds is not None else list(range(config.demos.n_demonstrators))
-    check_unique("--demo-seeds", seeds)
-    check_writable(args.results_dir, "results directory")
-    demo_sets = make_demo_sets([(config, d) for d in seeds], args.cache_dir, jobs=args.jobs,
-                               torch_threads=args.torch_threads, quiet=args.quiet, check=False)
-    task, version, log = get_task(args.task), code_version(), make_log(quiet=args.quiet)
-    rows = [demonstrators.demonstrator_rows(args.preset, demo_set, config.demos, d,
-                                            demos_key(task, config.demos, d), version)
-            for d, demo_set in zip(seeds, demo_sets, strict=True)]
-    demonstrators.record(args.results_dir, args.preset, pd.concat(rows, ignore_index=True))
-    failures = []
-    for d, demo_set in zip(seeds, demo_sets, strict=True):
-        summary = summarise(demo_set)
-        print(f"demonstrator {d}: bad checkpoint {summary['bad']['checkpoint']} return {summary['bad']['return']:.1f}; "
-              f"good checkpoint {summary['good']['checkpoint']} return {summary['good']['return']:.1f}; "
-              f"best unseen {max(u['return'] for u in summary['unseen']):.1f}; "
-              f"best unseen / good {summary['room_above_good']:.2f}")
-        print("  curve: " + ", ".join(f"{u['checkpoint']}: {u['return']:.0f}" for u in sorted(
-            [summary["bad"], summary["good"], *summary["unseen"]], key=lambda u: (u["checkpoint"], u["episode"]))))
-        try:
-            check_order(demo_set, config.demos, log, d)
-        except GenilError as error:
-            failures.append(str(error))
-    demonstrators.write_report(args.results_dir, args.preset)
-    print(f"report: {args.results_dir / args.preset / 'demonstrators.md'}; figure: "
-          f"python -m paper_figures demonstrators --preset {args.preset}")
-    if failures:
-        raise GenilError("; ".join(failures))
-    return 0
-
-
-def cmd_demos_import(args: argparse.Namespace) -> int:
-    from genil.pipeline.imports import import_demos
-
-    demo_set, path = import_demos(args.task, args.source, args.name, args.cache_dir, bad_episode=args.bad_episode,
-                                  good_episode=args.good_episode, replace=args.replace)
-    print(path)
-    for role, t in (("bad", demo_set.trajectories[demo_set.bad]), ("good", demo_set.trajectories[demo_set.good])):
-        print(f"{role:<4} {t.label}: return {t.episode_return:10.1f} ({len(t)} steps)")
-    returns = [t.episode_return for t in demo_set.unseen_trajectories]
-    print(f"unseen: {len(returns)} trajectories, returns {min(returns):.1f} to {max(returns):.1f}")
-    print(f"use it with: python -m genil run --task {args.task} --method genil --demos {args.name}")
-    return 0
-
-
-def cmd_demos_export(args: argparse.Namespace) -> int:
-    from genil.configuration.config import resolve_config
-    from genil.pipeline.exports import export_demos
-
-    config = resolve_config(args.preset, args.task, args.overrides)
-    manifest = export_demos(config, args.cache_dir, args.demo_seed, args.to)
-    print(manifest.parent)
-    print(f"import it elsewhere with: python -m genil demos import --task {args.task} --from {manifest.parent} "
-          f"--name {args.task}-{args.preset}-demo{args.demo_seed}")
-    return 0
-
-
 def _grid_options(args: argparse.Namespace):
     from genil.pipeline.grid import GridOptions
 
     return GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir,
-                       torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet)
+                       torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet,
+                       skip_recorded=getattr(args, "skip_recorded", False))
 
 
 def _summarise_results(results) -> None:
@@ -156,6 +85,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
     specs = expand(args.tasks, args.methods, args.seeds, args.preset, args.overrides,
                    variant_label(args.overrides, args.variant, args.demos), args.demo_seeds, args.demos)
     options = _grid_options(args)
+    if args.storage and args.skip_recorded:
+        raise GenilError("--skip-recorded is for a local grid; a study on --storage already skips its finished cells "
+                         "(drop one of the two)")
     if args.storage:
         done = run_grid_distributed(specs, options, args.storage, args.study_name, heartbeat=args.heartbeat)
         print(f"this worker ran {done} of {len(specs)} cells of study {args.study_name!r}")
@@ -247,35 +179,6 @@ def _compared(parser: argparse.ArgumentParser, *, required: bool, metric: str | 
     parser.add_argument("--metric", default=metric, help="the metric compared (default: normalized_score)")
 
 
-def _add_demos(sub) -> None:
-    demos = sub.add_parser("demos", help="train the PPO demonstrators, record their demo sets (cached), report them")
-    add_tasks(demos, "--task", help="the task (required)")
-    demos.add_argument("--demo-seeds", nargs="+", type=int, default=None,
-                       help="demonstrator seeds (default: 0 .. demos.n_demonstrators - 1)")
-    demos.add_argument("--jobs", type=int, default=1, help="demonstrators trained at once (default: 1)")
-    _common(demos)
-    demos.set_defaults(func=cmd_demos)
-    demos_sub = demos.add_subparsers(dest="demos_command", metavar="import | export")
-    imports = demos_sub.add_parser("import", help="store trajectories you already have as a demo set NAME")
-    add_tasks(imports, "--task", required=True)
-    imports.add_argument("--from", dest="source", required=True, metavar="PATH",
-                         help="a folder of .npz episodes with a manifest.json, or minari:<dataset id>")
-    imports.add_argument("--name", required=True, help="the set's name, for run/grid --demos NAME")
-    imports.add_argument("--bad-episode", type=int, default=None, help="Minari: the bad demo's episode id")
-    imports.add_argument("--good-episode", type=int, default=None, help="Minari: the good demo's episode id")
-    imports.add_argument("--replace", action="store_true", help="overwrite an imported set of the same name")
-    add_cache_dir(imports)
-    imports.set_defaults(func=cmd_demos_import)
-    exports = demos_sub.add_parser("export", help="write a cached demo set as a folder `demos import` reads")
-    add_tasks(exports, "--task", required=True)
-    exports.add_argument("--demo-seed", type=int, default=0, help="the demonstrator seed (default: 0)")
-    add_preset(exports)
-    add_overrides(exports, "the demos.* overrides the set was made with (repeatable)")
-    exports.add_argument("--to", type=Path, required=True, metavar="DIR", help="a new (or empty) folder")
-    add_cache_dir(exports)
-    exports.set_defaults(func=cmd_demos_export)
-
-
 def _add_run(sub) -> None:
     run = sub.add_parser("run", help="one (task, method, seed) run")
     add_tasks(run, "--task", required=True)
@@ -306,6 +209,9 @@ def _add_grid(sub) -> None:
     grid.add_argument("--heartbeat", type=float, default=30.0,
                       help="seconds between a running cell's heartbeats on --storage; 4 missed beats mark it failed "
                            "and another worker runs it again (default: 30)")
+    grid.add_argument("--skip-recorded", action="store_true",
+                      help="leave out the cells whose rows are already in --results-dir (to resume without the cache "
+                           "that made them; their demo sets must be the recorded ones: see `demos restore`)")
     grid.add_argument("--variant", default=None)
     grid.add_argument("--demos", default=None, metavar="NAME", help="learn from imported demo set NAME (see `demos import`)")
     _common(grid)
@@ -355,7 +261,7 @@ def _add_db(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="python -m genil", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    _add_demos(sub)
+    add_demos(sub)
     _add_run(sub)
     _add_grid(sub)
     _add_leaderboard(sub)

@@ -191,6 +191,16 @@ def test_a_table_plan_keeps_each_tasks_own_demonstrators(nested_results, tmp_pat
     assert "left out (no rows from its demonstrators): hopper (demonstrators 6, 7, 8, 9 asked for, 0, 1, 2, 3, 4, 5" in text
 
 
+def test_a_task_whose_planned_cells_are_incomplete_is_left_out_of_the_plan(nested_results, tmp_path, markdown_tables):
+    """No verdict from an interim look: hopper's plan names demonstrators 3-8, the rows have 3-5 only."""
+    text = write_plan_report(table_plan(tmp_path / "plan.toml", halfcheetah="0-5", hopper="3-8"), nested_results)
+    assert [r[2] for r in markdown_tables(text)[0][1:]] == ["`halfcheetah`"] * 2
+    assert ("hopper left out until its cells are complete: 3 of its 6 planned demonstrators have rows of both "
+            "`genil` and `trex`") in text
+    table_plan(tmp_path / "plan.toml", halfcheetah="4-7", hopper="3-8")
+    assert main(["compare", "--plan", str(tmp_path / "plan.toml"), "--results-dir", str(nested_results)]) == 2
+
+
 def test_a_table_plan_must_name_exactly_the_plans_tasks(nested_results, tmp_path, capsys):
     path = tmp_path / "plan.toml"
     with pytest.raises(GenilError, match=r"\[demonstrators\] table must name exactly .* missing \['hopper'\], extra \[\]"):

@@ -27,13 +27,10 @@ def test_the_parity_report_regenerates_and_each_tasks_policy_stage_follows_its_v
 
 
 def test_both_arms_use_the_same_demonstrator_seeds_and_the_numpy_backend_keys_apart():
-    import pandas as pd
-
     parity = _parity_module()
-    numpy_arm, sb3_arm = pd.read_parquet(parity.NUMPY_TABLE), pd.read_parquet(parity.SB3_TABLE)
     for task in parity.TASKS:
-        mine = numpy_arm[numpy_arm["task"] == task]
-        assert len(set(mine["demonstrator"])) >= 5
-        theirs = sb3_arm[(sb3_arm["task"] == task) & sb3_arm["demonstrator"].isin(set(mine["demonstrator"]))]
-        assert set(theirs["demonstrator"]) == set(mine["demonstrator"])
-        assert not set(mine["demos_key"]) & set(theirs["demos_key"]), "backend numpy is in the demonstrator key"
+        numpy_arm, sb3_arm = parity.curves(parity.PARITY_TABLE, task, "numpy"), parity.curves(parity.PARITY_TABLE, task, "sb3")
+        assert len(numpy_arm) >= 5 and set(numpy_arm.index) == set(sb3_arm.index), task
+        seeds = list(numpy_arm.index)
+        assert not parity.arm_keys(task, "numpy", seeds) & parity.arm_keys(task, "sb3", seeds), \
+            "backend numpy is in the demonstrator key"

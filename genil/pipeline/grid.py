@@ -51,6 +51,7 @@ class GridOptions:
     torch_threads: int = 1
     command: str = ""
     quiet: bool = False
+    skip_recorded: bool = False  # leave out cells whose rows are in the results tables (genil.pipeline.recorded)
 
     def __post_init__(self) -> None:
         check_stage(self.stage)  # fail before the grid starts, not at its first cell
@@ -174,16 +175,35 @@ def make_demo_sets(requests: Sequence[tuple[ExperimentConfig, int]], cache_dir: 
                              [check] * n))
 
 
-def prepare_demos(runs: Sequence[RunContext], options: GridOptions, jobs: int = 1) -> None:
-    """Train every demonstrator the grid's cells (resolved: :func:`preflight`) need, each once."""
+def prepare_demos(runs: Sequence[RunContext], options: GridOptions, jobs: int = 1) -> list[DemoSet | None]:
+    """Train every demonstrator the grid's cells (resolved: :func:`preflight`) need, each once; per cell its
+    demo set (None for a cell on an imported set, loaded when the run was resolved)."""
     requests: dict[tuple, tuple[ExperimentConfig, int]] = {}
+    cells = []
     for run in runs:
         if run.spec.demos is not None:  # nothing to train: the imported set was loaded when the run was resolved
+            cells.append(None)
             continue
         config, demonstrator = run.config, run.spec.demonstrator
-        requests.setdefault((run.spec.task, repr(config.demos), demonstrator), (config, demonstrator))
-    make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs, torch_threads=options.torch_threads,
-                   quiet=options.quiet)
+        cells.append(requests.setdefault((run.spec.task, repr(config.demos), demonstrator), (config, demonstrator)))
+    made = make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs, torch_threads=options.torch_threads,
+                          quiet=options.quiet)
+    by_request = {id(request): demo_set for request, demo_set in zip(requests.values(), made, strict=True)}
+    return [None if request is None else by_request[id(request)] for request in cells]
+
+
+def unrecorded(runs: list[RunContext], options: GridOptions, jobs: int) -> list[RunContext]:
+    """The cells whose rows are not yet in the results tables, after checking that every cell's demo set is
+    the one the results directory recorded (see :mod:`genil.pipeline.recorded`)."""
+    from genil.pipeline.recorded import check_demo_sets_match, recorded_runs
+
+    demo_sets = prepare_demos(runs, options, jobs)
+    preset = [(run, demo_set) for run, demo_set in zip(runs, demo_sets, strict=True) if demo_set is not None]
+    check_demo_sets_match([r for r, _ in preset], [d for _, d in preset], options.results_dir)
+    done = recorded_runs(runs, options.stage, options.results_dir)
+    make_log(quiet=options.quiet)(f"--skip-recorded: {sum(done)} of {len(runs)} cells are in {options.results_dir}; "
+                                  f"running the other {len(runs) - sum(done)}")
+    return [run for run, recorded in zip(runs, done, strict=True) if not recorded]
 
 
 def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> list[RunResult]:
@@ -192,8 +212,13 @@ def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> l
     check_writable(options.cache_dir, "cache directory")
     # Each cell resolved once, here: one clear error before any cell runs, not one per cell after hours.
     runs = [preflight(spec, options.results_dir, options.cache_dir) for spec in specs]
-    if jobs > 1:
+    if options.skip_recorded:
+        runs = unrecorded(runs, options, jobs)
+        specs = [run.spec for run in runs]
+    elif jobs > 1:
         prepare_demos(runs, options, jobs)
+    if not runs:
+        return []
     if len(runs) == 1:  # a single run raises its own error, not a one-line failure list
         return [_execute(runs[0], options)]
     results: list[RunResult] = []

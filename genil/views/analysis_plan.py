@@ -10,6 +10,10 @@ family (``"tasks"``: across the tasks of each comparison and metric;
 ``"plan"``: across every test in the plan) and per metric an equivalence
 margin for the TOST. ``python -m genil compare --plan PATH`` runs exactly that
 and writes the report the plan names; every other comparison is exploratory.
+
+A plan is read once, on complete cells: a task where some but not all of its
+planned demonstrators have rows of both methods is left out (named in the
+notes) until the rest exist, so no verdict comes from an interim look.
 """
 
 from __future__ import annotations
@@ -151,6 +155,23 @@ def default_plan_path(results_dir: Path, preset: str) -> Path:
     return Path(results_dir) / preset / PLAN_FILE
 
 
+def _complete_tasks(rows: pd.DataFrame, plan: AnalysisPlan, methods: tuple[str, str]) -> tuple[pd.DataFrame, list[str]]:
+    """``rows`` without the tasks whose planned demonstrators are only partly covered by both methods; notes."""
+    keep, notes = [], []
+    for task, mine in rows.groupby("task", sort=False):
+        planned = set(plan.demonstrators_of(str(task)))
+        covered = set.intersection(*(set(mine.loc[mine["method"] == m, "demonstrator"].astype(int)) for m in methods))
+        if planned <= covered:
+            keep.append(mine)
+        else:
+            notes.append(f"{task} left out until its cells are complete: {len(planned & covered)} of its {len(planned)} "
+                         f"planned demonstrators have rows of both `{methods[0]}` and `{methods[1]}`")
+    if not keep:
+        raise DataError(f"no task has rows of both `{methods[0]}` and `{methods[1]}` on all its planned demonstrators "
+                        f"({'; '.join(notes)}); run the missing cells first")
+    return pd.concat(keep, ignore_index=True), notes
+
+
 def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, list[str], list[pd.DataFrame]]:
     """Every (comparison, metric, task) row of the plan, Holm per the plan's family; notes; the rows used."""
     results, notes, used = [], [], []
@@ -159,6 +180,7 @@ def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, lis
             try:
                 chosen, _, extra = comparison_rows(results_dir, plan.preset, plan.method, other, metric,
                                                    tasks=plan.tasks, demonstrators=dict(plan.demonstrators))
+                chosen, incomplete = _complete_tasks(chosen, plan, (plan.method, other))
             except DataError as error:
                 raise DataError(f"plan {plan.path} ({other} / {metric}): {error} (the plan file says how)") from None
             result = compare_paired(unit_means(chosen), a=plan.method, b=other, alpha=plan.alpha,
@@ -166,7 +188,7 @@ def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, lis
                                     tasks=[t for t in plan.tasks if t in set(chosen["task"])])
             result.insert(0, "metric", metric)
             results.append(result[result["task"] != AGGREGATE])
-            notes += [f"{other} / {metric}: {n}" for n in extra]
+            notes += [f"{other} / {metric}: {n}" for n in [*extra, *incomplete]]
             used.append(chosen)
     table = pd.concat(results, ignore_index=True)
     if plan.family == "plan":

@@ -1,0 +1,81 @@
+"""``grid --skip-recorded``: leave out the cells whose rows are already in the results tables.
+
+A grid resumes from its run directories in the cache; when the cache is gone (a new machine, a lost
+disk) the committed rows are what is left. A cell counts as recorded when the runs table holds
+policy rows of it (with ``--stage extrapolation``: extrapolation rows) under its config hash. A run
+writes all its rows in one step, so one policy row stands for every model's; and a cell run with
+``--stage all`` writes its extrapolation rows in that same step (a cell whose policy rows came from
+a ``--stage policy`` run alone counts as recorded too).
+
+Rows made in another session are only comparable with new ones when both came from the same demo
+sets. So the demo set behind every cell is checked first against the demonstrator rows of the
+results directory (what ``python -m genil demos`` recorded there): a demonstrator retrained on
+another CPU has other trajectory returns, and the grid stops, naming ``demos restore``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from genil.infra.errors import DataError
+from genil.infra.results import RUN_COLUMNS, RUN_IDENTITY, read_table, table_path
+from genil.pipeline import demonstrators
+from genil.pipeline.demos import demos_key
+from genil.pipeline.rows import run_identity
+from genil.pipeline.run_spec import RunContext
+
+TRAJECTORY = ["role", "checkpoint", "episode"]
+
+
+def _identities(table: pd.DataFrame) -> pd.Series:
+    return pd.Series(list(zip(*(table[c] for c in RUN_IDENTITY), strict=True)), index=table.index, dtype=object)
+
+
+def is_recorded(runs: pd.DataFrame, run: RunContext, stage: str) -> bool:
+    """Whether the tables hold ``run``'s rows for ``stage`` (see the module docstring)."""
+    identity = tuple(run_identity(run.spec, run.key)[c] for c in RUN_IDENTITY)
+    mine = runs[runs["_identity"] == identity]
+    return bool((mine["stage"] == ("extrapolation" if stage == "extrapolation" else "policy")).any())
+
+
+def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> list[bool]:
+    """Per cell of ``runs`` (resolved): whether its rows for ``stage`` are in ``results_dir``'s tables."""
+    if not runs:
+        return []
+    preset = runs[0].spec.preset
+    table = read_table(table_path(results_dir, preset), RUN_COLUMNS)
+    table["_identity"] = _identities(table)
+    return [is_recorded(table, run, stage) for run in runs]
+
+
+def check_demo_sets_match(runs: Sequence[RunContext], demo_sets: Sequence, results_dir: Path) -> None:
+    """Raise :class:`DataError` unless each run's demo set (same order) has the trajectory returns that
+    ``results_dir``'s demonstrator rows recorded for its demos key."""
+    checked: set[tuple[str, str]] = set()
+    for run, demo_set in zip(runs, demo_sets, strict=True):
+        key = demos_key(run.task, run.config.demos, run.spec.demonstrator)
+        if (run.spec.task, key) in checked:
+            continue
+        checked.add((run.spec.task, key))
+        table = demonstrators.load(results_dir, run.spec.preset)
+        recorded = table[(table["task"] == run.spec.task) & (table["demos_key"] == key)]
+        where = table_path(results_dir, run.spec.preset, demonstrators.DEMONSTRATORS_FILE)
+        if recorded.empty:
+            raise DataError(
+                f"--skip-recorded: {where} has no rows for {run.spec.task} demonstrator {run.spec.demonstrator} "
+                f"(demos key {key}) to check its demo set against; record them with `python -m genil demos --task "
+                f"{run.spec.task} --demo-seeds {run.spec.demonstrator} --preset {run.spec.preset} --results-dir {results_dir}`")
+        now = demonstrators.demonstrator_rows(run.spec.preset, demo_set, run.config.demos, run.spec.demonstrator, key, "")
+        both = recorded.merge(now, on=TRAJECTORY, how="outer", suffixes=("_recorded", "_now"))
+        if len(both) != len(now) or not np.allclose(both["true_return_recorded"], both["true_return_now"],
+                                                    rtol=1e-9, atol=1e-9):
+            raise DataError(
+                f"--skip-recorded: the cached demo set of {run.spec.task} demonstrator {run.spec.demonstrator} is not the "
+                f"one recorded in {where} (a demonstrator trained again, perhaps on another CPU, is another "
+                "demonstrator); put the recorded one back with `python -m genil demos restore --preset "
+                f"{run.spec.preset} --results-dir {results_dir}` (after moving the cache entry aside), or rerun "
+                "every cell without --skip-recorded")

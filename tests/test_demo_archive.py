@@ -1,0 +1,156 @@
+"""``demos archive`` / ``demos restore`` and ``grid --skip-recorded``: resuming a grid without the cache that made its rows."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from genil.cli import main
+from genil.configuration.config import preset
+from genil.core.tasks import get_task
+from genil.infra.store import file_sha256
+from genil.pipeline.demos import demos_dir, demos_key
+from genil.pipeline.grid import GridOptions, expand, run_grid
+
+FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
+SMOKE = preset("smoke", "halfcheetah")
+KEY = demos_key(get_task("halfcheetah"), SMOKE.demos, 0)
+
+
+def _cli(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _cache_with(tmp_path: Path, name: str, source: Path = FIXTURE) -> Path:
+    """A cache holding ``source`` as smoke HalfCheetah demonstrator 0."""
+    directory = demos_dir(tmp_path / name, get_task("halfcheetah"), SMOKE.demos, 0)
+    directory.mkdir(parents=True)
+    shutil.copy(source, directory / "demos.npz")
+    return tmp_path / name
+
+
+def test_an_archived_demo_set_restores_to_the_same_bytes_under_its_key(tmp_path, capsys):
+    cache, results = _cache_with(tmp_path, "cache"), tmp_path / "results"
+    code, out, err = _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                          "--results-dir", str(results), "--cache-dir", str(cache))
+    assert code == 0, err
+    archived = results / "smoke" / "demo_sets" / "halfcheetah" / f"{KEY}.npz"
+    assert out.splitlines()[0] == str(archived) and file_sha256(archived) == file_sha256(FIXTURE)
+    elsewhere = tmp_path / "fresh-cache"
+    code, out, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                          "--cache-dir", str(elsewhere))
+    assert code == 0, err
+    restored = demos_dir(elsewhere, get_task("halfcheetah"), SMOKE.demos, 0) / "demos.npz"
+    assert file_sha256(restored) == file_sha256(FIXTURE) and "1 of 1 archived demo sets restored" in out
+    code, out, _ = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                        "--cache-dir", str(elsewhere))
+    assert code == 0 and "already cached, the same bytes" in out and "0 of 1" in out
+
+
+def _other_demo_set(tmp_path: Path) -> Path:
+    """The fixture with its good demo's rewards changed: the same key, other arrays."""
+    import dataclasses
+
+    from genil.core.data import DemoSet
+
+    original = DemoSet.load(FIXTURE)
+    good = original.trajectories[original.good]
+    changed = dataclasses.replace(good, rewards=good.rewards + 1.0)
+    trajectories = tuple(changed if i == original.good else t for i, t in enumerate(original.trajectories))
+    other = DemoSet(original.task, trajectories, original.bad, original.good, original.unseen, original.metadata)
+    path = tmp_path / "other.npz"
+    other.save(path)
+    return path
+
+
+def test_restore_never_replaces_a_different_cached_set_and_archive_never_replaces_an_archived_one(tmp_path, capsys):
+    results = tmp_path / "results"
+    assert _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                "--results-dir", str(results), "--cache-dir", str(_cache_with(tmp_path, "cache")))[0] == 0
+    other = _other_demo_set(tmp_path)
+    retrained = _cache_with(tmp_path, "retrained", other)
+    before = file_sha256(demos_dir(retrained, get_task("halfcheetah"), SMOKE.demos, 0) / "demos.npz")
+    code, _, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                        "--cache-dir", str(retrained))
+    assert code == 2 and "differs from the archived" in err and "move the cache entry aside" in err
+    assert file_sha256(demos_dir(retrained, get_task("halfcheetah"), SMOKE.demos, 0) / "demos.npz") == before
+    code, _, err = _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                        "--results-dir", str(results), "--cache-dir", str(retrained))
+    assert code == 2 and "holds another demo set" in err
+    assert file_sha256(results / "smoke" / "demo_sets" / "halfcheetah" / f"{KEY}.npz") == file_sha256(FIXTURE)
+
+
+def test_archiving_a_demonstrator_that_is_not_cached_names_the_command(tmp_path, capsys):
+    code, _, err = _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "4", "--preset", "smoke",
+                        "--results-dir", str(tmp_path / "results"), "--cache-dir", str(tmp_path / "empty"))
+    assert code == 2 and "python -m genil demos --task halfcheetah --demo-seeds 4" in err
+    assert not (tmp_path / "results").exists()
+
+
+SPECS = dict(tasks=["halfcheetah"], methods=["genil", "trex", "drex", "bc"], seeds=[0, 1], preset="smoke")
+
+
+@pytest.fixture
+def committed(smoke_results, tmp_path, capsys):
+    """A copy of the smoke results with their demonstrator rows and archived demo sets, and an empty new cache
+    holding only the restored sets: what a fresh clone of a committed grid has."""
+    results = tmp_path / "results"
+    shutil.copytree(smoke_results.results_dir, results)
+    cache = str(smoke_results.cache_dir)
+    for argv in (["demos", "--task", "halfcheetah", "--demo-seeds", "0", "1", "--preset", "smoke", "--quiet"],
+                 ["demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "1", "--preset", "smoke"]):
+        assert _cli(capsys, *argv, "--results-dir", str(results), "--cache-dir", cache)[0] == 0
+    fresh = tmp_path / "fresh-cache"
+    assert _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                "--cache-dir", str(fresh))[0] == 0
+    return results, fresh
+
+
+def test_skip_recorded_runs_only_the_missing_cell_on_a_fresh_cache(committed):
+    results, fresh = committed
+    runs_path = results / "smoke" / "runs.parquet"
+    table = pd.read_parquet(runs_path)
+    missing = (table["method"] == "bc") & (table["demonstrator"] == 1)
+    assert missing.any()
+    pd.DataFrame(table[~missing]).to_parquet(runs_path)
+    options = GridOptions(stage="all", results_dir=results, cache_dir=fresh, quiet=True, skip_recorded=True)
+    ran = run_grid(expand(**SPECS), options)
+    assert [(r.spec.method, r.spec.demonstrator) for r in ran] == [("bc", 1)]
+    after = pd.read_parquet(runs_path)
+    keys = ["method", "demonstrator", "seed", "trial", "stage", "metric"]
+    pd.testing.assert_frame_equal(after[~after["method"].eq("bc") | after["demonstrator"].ne(1)].sort_values(keys)
+                                  .reset_index(drop=True), table[~missing].sort_values(keys).reset_index(drop=True))
+    assert set(after.loc[(after["method"] == "bc") & (after["demonstrator"] == 1), "stage"]) == {"policy"}
+    assert not (fresh / "runs" / "smoke" / "halfcheetah" / "genil").exists(), "recorded cells do not run"
+    assert run_grid(expand(**SPECS), options) == [], "now every cell is recorded"
+
+
+def test_skip_recorded_refuses_a_demo_set_that_is_not_the_recorded_one(committed, capsys):
+    results, fresh = committed
+    rows_path = results / "smoke" / "demonstrators.parquet"
+    rows = pd.read_parquet(rows_path)
+    rows.loc[(rows["demonstrator"] == 1) & (rows["role"] == "good"), "true_return"] += 1.0  # as if retrained elsewhere
+    rows.to_parquet(rows_path)
+    before = file_sha256(results / "smoke" / "runs.parquet")
+    code, _, err = _cli(capsys, "grid", "--tasks", "halfcheetah", "--methods", "genil", "bc", "--seeds", "0", "1",
+                        "--preset", "smoke", "--skip-recorded", "--results-dir", str(results), "--cache-dir", str(fresh))
+    assert code == 2 and "demonstrator 1 is not the one recorded" in err and "demos restore" in err
+    assert file_sha256(results / "smoke" / "runs.parquet") == before
+    code, _, err = _cli(capsys, "grid", "--tasks", "halfcheetah", "--methods", "bc", "--seeds", "0", "--preset", "smoke",
+                        "--skip-recorded", "--storage", f"sqlite:///{results}/grid.db",
+                        "--results-dir", str(results), "--cache-dir", str(fresh))
+    assert code == 2 and "--skip-recorded is for a local grid" in err
+
+
+def test_skip_recorded_needs_demonstrator_rows_to_check_against(smoke_results, tmp_path, capsys):
+    results = tmp_path / "results"
+    shutil.copytree(smoke_results.results_dir, results)
+    (results / "smoke" / "demonstrators.parquet").unlink(missing_ok=True)
+    code, _, err = _cli(capsys, "grid", "--tasks", "halfcheetah", "--methods", "bc", "--seeds", "0", "--preset", "smoke",
+                        "--skip-recorded", "--results-dir", str(results), "--cache-dir", str(smoke_results.cache_dir))
+    assert code == 2 and "no rows for halfcheetah demonstrator 0" in err and "python -m genil demos --task halfcheetah" in err
