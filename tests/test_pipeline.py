@@ -18,6 +18,7 @@ from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
 from genil.infra.results import load_points, load_runs, read_table, table_path
 from genil.infra.seeding import child_seed, derive_seed, make_rng
+from genil.methods.base import LearnedReward, TrueReward
 from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
 from genil.pipeline.demos import demos_dir, load_or_create_demos
 from genil.pipeline.grid import GridOptions, expand, run_grid
@@ -255,6 +256,31 @@ def test_random_reward_is_an_untrained_net_from_the_run_rng(calibration_results)
         for name, value in fresh.state_dict().items():
             torch.testing.assert_close(member.state_dict()[name], value, rtol=0, atol=0)
     assert set(run.rows["stage"]) == {"extrapolation", "policy"}
+
+
+def test_runs_with_the_same_ppo_inputs_train_ppo_once(calibration_results, halfcheetah_demos_1, cache_dir, tmp_path):
+    """The oracle of seed 0 on demonstrator 1 is the same PPO as on demonstrator 0: copied, not trained again."""
+    from genil.pipeline.policy_stage import ppo_key
+    from genil.pipeline.run_spec import resolve_run
+
+    first = calibration_results[1]["oracle"]
+    again = execute(RunSpec("halfcheetah", "oracle", 0, "smoke", demonstrator=1), "all", results_dir=tmp_path,
+                    cache_dir=cache_dir, quiet=True)
+    assert again.directory != first.directory
+    assert "the same PPO inputs were trained and evaluated before" in (again.directory / "log.txt").read_text()
+    for trial in range(first.spec.config().policy.n_models):
+        for name in (f"policy_{trial}.json", f"ppo_{trial}.zip", f"curve_{trial}.json"):
+            assert (again.directory / name).read_bytes() == (first.directory / name).read_bytes(), name
+    assert again.rows.loc[again.rows.metric == "return_mean", "value"].tolist() == \
+        first.rows.loc[first.rows.metric == "return_mean", "value"].tolist()
+    # a reward with other parameters, or another seed, is another PPO model
+    run = resolve_run(RunSpec("halfcheetah", "random_reward", 0, "smoke", demonstrator=0), cache_dir)
+    config, task = run.config, get_task("halfcheetah")
+    nets = [make_reward_net("mlp", (17,), None, config.reward, s) for s in (1, 1, 2)]
+    learned = [LearnedReward(RewardModel("mlp", (17,), None, config.reward, [n])) for n in nets]
+    keys = [ppo_key(run, r, 5, 6) for r in learned]
+    assert keys[0] == keys[1] != keys[2] and ppo_key(run, learned[0], 5, 7) != keys[0]
+    assert ppo_key(run, TrueReward(), 5, 6) not in keys and task.name == "halfcheetah"
 
 
 def test_normalised_observations_are_saved_and_used_in_evaluation(calibration_results):

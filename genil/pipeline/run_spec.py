@@ -96,6 +96,11 @@ def run_key(spec: RunSpec, config: ExperimentConfig, task: Task, method: Method,
     )
 
 
+def shared_ppo_directory(run_dir: Path, task: str, key: str) -> Path:
+    """``<cache>/ppo/<task>/<key>/`` in the cache that holds run directory ``run_dir`` (laid out by :func:`run_directory`)."""
+    return Path(run_dir).parents[4] / "ppo" / task / key
+
+
 def run_directory(cache_dir: Path, spec: RunSpec, key: str) -> Path:
     """``spec`` must be resolved (:meth:`RunSpec.resolved`): its demonstrator names the directory."""
     if spec.demonstrator is None:
