@@ -179,17 +179,17 @@ def prepare_demos(runs: Sequence[RunContext], options: GridOptions, jobs: int = 
     """Train every demonstrator the grid's cells (resolved: :func:`preflight`) need, each once; per cell its
     demo set (None for a cell on an imported set, loaded when the run was resolved)."""
     requests: dict[tuple, tuple[ExperimentConfig, int]] = {}
-    cells = []
+    cells: list[tuple | None] = []
     for run in runs:
         if run.spec.demos is not None:  # nothing to train: the imported set was loaded when the run was resolved
             cells.append(None)
             continue
         config, demonstrator = run.config, run.spec.demonstrator
-        cells.append(requests.setdefault((run.spec.task, repr(config.demos), demonstrator), (config, demonstrator)))
-    made = make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs, torch_threads=options.torch_threads,
-                          quiet=options.quiet)
-    by_request = {id(request): demo_set for request, demo_set in zip(requests.values(), made, strict=True)}
-    return [None if request is None else by_request[id(request)] for request in cells]
+        cells.append((run.spec.task, repr(config.demos), demonstrator))
+        requests.setdefault(cells[-1], (config, demonstrator))
+    made = dict(zip(requests, make_demo_sets(list(requests.values()), options.cache_dir, jobs=jobs,
+                                             torch_threads=options.torch_threads, quiet=options.quiet), strict=True))
+    return [None if cell is None else made[cell] for cell in cells]
 
 
 def unrecorded(runs: list[RunContext], options: GridOptions, jobs: int) -> list[RunContext]:
@@ -198,8 +198,8 @@ def unrecorded(runs: list[RunContext], options: GridOptions, jobs: int) -> list[
     from genil.pipeline.recorded import check_demo_sets_match, recorded_runs
 
     demo_sets = prepare_demos(runs, options, jobs)
-    preset = [(run, demo_set) for run, demo_set in zip(runs, demo_sets, strict=True) if demo_set is not None]
-    check_demo_sets_match([r for r, _ in preset], [d for _, d in preset], options.results_dir)
+    trained = [(run, demo_set) for run, demo_set in zip(runs, demo_sets, strict=True) if demo_set is not None]
+    check_demo_sets_match([r for r, _ in trained], [d for _, d in trained], options.results_dir)
     done = recorded_runs(runs, options.stage, options.results_dir)
     make_log(quiet=options.quiet)(f"--skip-recorded: {sum(done)} of {len(runs)} cells are in {options.results_dir}; "
                                   f"running the other {len(runs) - sum(done)}")

@@ -31,37 +31,30 @@ from genil.pipeline.run_spec import RunContext
 TRAJECTORY = ["role", "checkpoint", "episode"]
 
 
-def _identities(table: pd.DataFrame) -> pd.Series:
-    return pd.Series(list(zip(*(table[c] for c in RUN_IDENTITY), strict=True)), index=table.index, dtype=object)
-
-
-def is_recorded(runs: pd.DataFrame, run: RunContext, stage: str) -> bool:
-    """Whether the tables hold ``run``'s rows for ``stage`` (see the module docstring)."""
-    identity = tuple(run_identity(run.spec, run.key)[c] for c in RUN_IDENTITY)
-    mine = runs[runs["_identity"] == identity]
-    return bool((mine["stage"] == ("extrapolation" if stage == "extrapolation" else "policy")).any())
-
-
 def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> list[bool]:
-    """Per cell of ``runs`` (resolved): whether its rows for ``stage`` are in ``results_dir``'s tables."""
+    """Per cell of ``runs`` (resolved): whether its rows for ``stage`` are in ``results_dir``'s tables
+    (see the module docstring)."""
     if not runs:
         return []
-    preset = runs[0].spec.preset
-    table = read_table(table_path(results_dir, preset), RUN_COLUMNS)
-    table["_identity"] = _identities(table)
-    return [is_recorded(table, run, stage) for run in runs]
+    table = read_table(table_path(results_dir, runs[0].spec.preset), RUN_COLUMNS)
+    rows = table[table["stage"] == ("extrapolation" if stage == "extrapolation" else "policy")]
+    recorded = set(zip(*(rows[c] for c in RUN_IDENTITY), strict=True))
+    return [tuple(run_identity(run.spec, run.key)[c] for c in RUN_IDENTITY) in recorded for run in runs]
 
 
 def check_demo_sets_match(runs: Sequence[RunContext], demo_sets: Sequence, results_dir: Path) -> None:
     """Raise :class:`DataError` unless each run's demo set (same order) has the trajectory returns that
     ``results_dir``'s demonstrator rows recorded for its demos key."""
     checked: set[tuple[str, str]] = set()
+    tables: dict[str, pd.DataFrame] = {}  # per preset, read once
     for run, demo_set in zip(runs, demo_sets, strict=True):
         key = demos_key(run.task, run.config.demos, run.spec.demonstrator)
         if (run.spec.task, key) in checked:
             continue
         checked.add((run.spec.task, key))
-        table = demonstrators.load(results_dir, run.spec.preset)
+        if run.spec.preset not in tables:
+            tables[run.spec.preset] = demonstrators.load(results_dir, run.spec.preset)
+        table = tables[run.spec.preset]
         recorded = table[(table["task"] == run.spec.task) & (table["demos_key"] == key)]
         where = table_path(results_dir, run.spec.preset, demonstrators.DEMONSTRATORS_FILE)
         if recorded.empty:
