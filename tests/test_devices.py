@@ -1,9 +1,10 @@
-"""Device selection (``--device auto|cpu|cuda``) and the hardware every run and row records, on the CPU."""
+"""Device selection (``--device auto|cpu|cuda``) and the hardware and code version every run and row records, on the CPU."""
 
 from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 from pathlib import Path
 
 import pandas as pd
@@ -16,7 +17,15 @@ from genil.configuration.config import preset
 from genil.core.tasks import get_task
 from genil.infra import devices
 from genil.infra.devices import DEVICE_VARIABLE, resolve_device, select_device, selected_device
-from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED, cpu_model, hardware, mixed_hardware, torch_build
+from genil.infra.provenance import (
+    HARDWARE_COLUMNS,
+    UNRECORDED,
+    code_version,
+    cpu_model,
+    hardware,
+    mixed_hardware,
+    torch_build,
+)
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_runs, read_table, table_path, upsert
 from genil.pipeline.imports import imported_dir
 from genil.pipeline.run_spec import RunSpec, resolve_run
@@ -73,6 +82,26 @@ def test_hardware_names_the_cpu_the_torch_build_and_the_device():
     assert set(stamp) == set(HARDWARE_COLUMNS) and stamp["device"] == "cpu"
     assert stamp["cpu_model"] == cpu_model() and stamp["cpu_model"] not in ("", UNRECORDED)
     assert stamp["torch_build"] == torch_build() and torch_build().startswith(torch.__version__.split("+")[0])
+
+
+def test_the_code_version_is_dirty_for_changed_code_only_not_for_rows_written_into_tracked_tables(tmp_path):
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                              capture_output=True, text=True, check=True).stdout.strip()
+
+    for path, text in {"genil/method.py": "x = 1\n", "results/small/runs.csv": "value\n1\n", "README.md": "a\n"}.items():
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(text)
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "first")
+    commit = git("rev-parse", "--short=10", "HEAD")
+    assert code_version(tmp_path) == commit
+    (tmp_path / "results/small/runs.csv").write_text("value\n1\n2\n")
+    (tmp_path / "README.md").write_text("b\n")
+    assert code_version(tmp_path) == commit, "rows and docs are not code"
+    (tmp_path / "genil/method.py").write_text("x = 2\n")
+    assert code_version(tmp_path) == commit + "+dirty"
 
 
 def _imported_fixture(cache: Path) -> None:

@@ -22,15 +22,23 @@ import pandas as pd
 PACKAGES = ("torch", "stable-baselines3", "gymnasium", "ale-py", "mujoco", "numpy", "optuna", "pandas", "scipy")
 
 
-def code_version() -> str:
-    """The git commit of this checkout (``+dirty`` with local changes), else the package version."""
-    root = Path(__file__).resolve().parents[2]  # the checkout: genil/infra/provenance.py
+CODE_PATHS = ("genil", "baselines", "ablations", "paper_figures", "pyproject.toml")
+"""The checkout's paths that make up the code; changes elsewhere (results tables, docs, tests) leave it clean."""
+
+
+def code_version(root: Path | None = None) -> str:
+    """The git commit of the checkout at ``root`` (default: this package's), ``+dirty`` when a tracked file under
+    :data:`CODE_PATHS` has local changes, else the package version.
+
+    Writing rows into a tracked results table is not a code change, so the rows of a long run stay clean."""
+    root = Path(__file__).resolve().parents[2] if root is None else Path(root)  # genil/infra/provenance.py
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short=10", "HEAD"], capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS],
+            capture_output=True, text=True,
         ).stdout.strip()
         return commit + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
