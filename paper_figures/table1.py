@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from genil.configuration.arguments import DEFAULT_RESULTS
 from genil.configuration.registry import CALIBRATION
 from genil.core.tasks import get_task
 from genil.estimators.paired import demonstrator_means, nesting
@@ -179,6 +180,12 @@ def normalised_block(runs: pd.DataFrame, tasks: Sequence[str], methods: Sequence
             f"({MISSING} without calibration rows); both the mean over units (seeds).\n\n" + markdown_table(header, rows))
 
 
+def _location_flags(results_dir: Path, preset: str, out_dir: Path) -> str:
+    """The ``--results-dir`` and ``--out`` that regenerate a table written away from the default folders."""
+    flags = "" if Path(results_dir) == DEFAULT_RESULTS else f" --results-dir {results_dir}"
+    return flags + ("" if Path(out_dir) == Path("paper_figures") / preset else f" --out {out_dir}")
+
+
 def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
           methods: Sequence[str] | None = None) -> list[Path]:
     """Write ``table1_<preset>.md``, ``table1_<preset>.tex`` and ``table1_literature.tex`` into ``out_dir``."""
@@ -201,7 +208,8 @@ def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str]
         "True return of PPO policies trained on each learned reward (BC: the cloned policy): mean and sample std "
         "over demonstrators, each demonstrator's value the mean over its seeds × PPO models; n = number of "
         "demonstrators (the independent unit); best mean per task in bold.",
-        f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}`.",
+        f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}"
+        f"{_location_flags(results_dir, preset, out_dir)}`.",
         "",
         markdown(cells, task_list, method_list, with_n=True),
         *([f"Not counted in n (no finite value): {'; '.join(missing)}.", ""] if missing else []),

@@ -55,7 +55,7 @@ def regenerated(tmp_path_factory):
             assert genil_main(["compare", "--a", "genil", "--b", b, "--metric", metric, "--preset", PRESET,
                                "--quiet"]) == 0
         assert genil_main(["compare", "--plan", "--preset", PRESET, "--quiet"]) == 0
-        assert figures_main(["table1", "--preset", PRESET, "--out", "figures"]) == 0
+        assert figures_main(["table1", "--preset", PRESET]) == 0
     return work
 
 
@@ -64,23 +64,28 @@ def regenerated(tmp_path_factory):
     *[(_comparison_file(b, m), _comparison_file(b, m)) for b, m in COMPARISONS],
     ("results/small/analysis_pilot.md", "results/small/analysis_pilot.md"),
     ("results/small/analysis_pilot.csv", "results/small/analysis_pilot.csv"),
-    ("figures/table1_small.md", "paper_figures/small/table1_small.md"),
+    ("paper_figures/small/table1_small.md",) * 2,
 ])
 def test_committed_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
     ours, committed = (regenerated / regenerated_path).read_text(), (ROOT / committed_path).read_text()
     assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
 
 
-def test_readme_results_table_quotes_table1(regenerated):
-    table1 = (regenerated / "figures" / "table1_small.md").read_text()
+def assert_readme_quotes_table1(table1: str, readme: str) -> None:
+    """The first HalfCheetah and Hopper rows of ``readme`` quote Table 1's (``table1``, its Markdown) mean ± std
+    of GenIL, T-REX, D-REX and BC."""
     measured = table1.split("## Published numbers")[0]
-    readme = (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
     for task in ("HalfCheetah", "Hopper"):
         cells = re.search(rf"^\| {task} \|(.*)$", measured, re.M).group(1).split("|")
         avg_std = [(cells[k].strip(" *"), cells[k + 1].strip()) for k in (0, 3, 6, 9)]  # GenIL, T-REX, D-REX, BC
         row = re.search(rf"^\| {task} \|(.*)$", readme, re.M).group(1).split("|")
         quoted = [tuple(cell.replace("*", "").strip().split(" ± ")) for cell in row[:4]]
         assert quoted == avg_std, f"README Results row {task} does not match Table 1"
+
+
+def test_readme_results_table_quotes_table1(regenerated):
+    assert_readme_quotes_table1((regenerated / "paper_figures" / "small" / "table1_small.md").read_text(),
+                                (ROOT / "README.md").read_text().split("**Table 1, the pilot**")[1])
 
 
 PLANNED = [("trex", "spearman"), ("trex", "normalized_score")]

@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from genil.cli import main
+from genil.estimators.stats import iqm
 from genil.infra.errors import DataError
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
 from genil.views.leaderboard import write_leaderboard
@@ -17,7 +18,7 @@ from genil.views.reports import comparison_paths, fmt, write_comparison
 
 ROOT = Path(__file__).resolve().parent.parent
 
-BOARD_HEADER = ["rank", "method", "mean score", "95% CI", "IQM calibrated", "demonstrators × seeds", "ICC", "effective n",
+BOARD_HEADER = ["rank", "method", "mean score", "95% CI", "IQM calibrated", "IQM score (demonstrators)", "demonstrators × seeds", "ICC", "effective n",
                 "demonstrators", "mean return", "Spearman", "Kendall", "partial Spearman (length)", "Spearman above good",
                 "above good ranked above"]
 
@@ -44,7 +45,7 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
     scores = [float(r[2]) for r in table[1:]]
     assert scores == sorted(scores, reverse=True)
     by_method = {r[1]: r for r in table[1:]}
-    assert by_method["`bc`"][10:] == ["—"] * 5 and by_method["`bc`"][5] == "2 × 1"
+    assert by_method["`bc`"][11:] == ["—"] * 5 and by_method["`bc`"][6] == "2 × 1"
     extrapolation = runs[(runs["stage"] == "extrapolation") & (runs["variant"] == "default")]
     for column, name in (("spearman_above_good", "Spearman above good"),
                          ("frac_above_good_ranked_above", "above good ranked above")):
@@ -55,7 +56,11 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
             assert by_method[f"`{method}`"][cell] == fmt(values.mean())  # NaN seeds skipped; all NaN: —
     # two demonstrators of one (demonstrator, seed) run each, not runs x PPO models; seeds 0 and 1 learn from
     # demonstrators 0 and 1, so there is no within-demonstrator variance (no ICC) and the effective n is 2
-    assert by_method["`genil`"][5:9] == ["2 × 1", "—", "2.0", "0, 1"]
+    assert by_method["`genil`"][6:10] == ["2 × 1", "—", "2.0", "0, 1"]
+    policy = runs[(runs["stage"] == "policy") & (runs["variant"] == "default") & (runs["metric"] == "normalized_score")]
+    for method in ("genil", "trex", "drex", "bc"):
+        per_demonstrator = policy[policy["method"] == method].groupby("demonstrator")["value"].mean().to_numpy()
+        assert by_method[f"`{method}`"][5] == fmt(iqm(per_demonstrator), 3)
     assert all(r[4] == "—" for r in table[1:]), "no calibration rows in these runs"
     for row in table[1:]:
         low, high = (float(x) for x in row[3].strip("[]").split(","))

@@ -107,15 +107,17 @@ def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, cal
         corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
         cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in BOARD_METRICS]
         nested = _nesting_cells(units) if len(units) else [MISSING] * 3
-        entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high, unit=f"{unit}s"), fmt(_iqm(second.to_numpy(np.float64)), 3),
+        demonstrator_iqm = _iqm(units.groupby("demonstrator")["value"].mean().to_numpy(np.float64))
+        entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high, unit=f"{unit}s"),
+                                           fmt(_iqm(second.to_numpy(np.float64)), 3), fmt(demonstrator_iqm, 3),
                                            *nested, join_sorted(mine["demonstrator"].astype(int)), fmt(mean_return),
                                            *cells]))
     methods = [e for e in entries if e[1] not in CALIBRATION]
     ranked = sorted(methods, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
     rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
-    header = ["rank", "method", SCORE_NAME[unit], "95% CI", "IQM calibrated", "demonstrators × seeds", "ICC",
-              "effective n", "demonstrators", "mean return", "Spearman", "Kendall", "partial Spearman (length)",
-              "Spearman above good", "above good ranked above"]
+    header = ["rank", "method", SCORE_NAME[unit], "95% CI", "IQM calibrated", "IQM score (demonstrators)",
+              "demonstrators × seeds", "ICC", "effective n", "demonstrators", "mean return", "Spearman", "Kendall",
+              "partial Spearman (length)", "Spearman above good", "above good ranked above"]
     text = f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
     references = [[f"`{m}`", *cells] for _, m, cells in entries if m in CALIBRATION]
     if references:
@@ -216,6 +218,8 @@ def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: st
         "`random_reward` (PPO on an untrained reward net) calibration rows: 0 = what PPO makes of a reward that "
         "learned nothing, 1 = what it makes of the true reward, both through the same policy stage and config. "
         "The calibration rows are shown apart, never ranked or aggregated.",
+        "- **IQM score (demonstrators)**: the interquartile mean over demonstrators of each demonstrator's mean "
+        "score; for the `oracle` it says how far past the good demo a right reward takes this policy stage.",
         "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over runs; "
         "**partial Spearman (length)** controls for episode length. "
         f"{MISSING} for BC, which learns no reward.",
