@@ -16,6 +16,7 @@ import torch
 from genil.configuration.config import preset
 from genil.infra.progress import make_log
 from genil.pipeline.demos import load_or_create_demos
+from genil.pipeline.grid import make_demo_sets
 
 torch.set_num_threads(1)
 # The suite checks the CPU path, determinism bit for bit included, on a GPU machine too (benchmarks/gpu_check.sh
@@ -106,26 +107,30 @@ def cache_copy(cache_dir, tmp_path):
     return copy
 
 
-def _smoke_demos(task: str, cache_dir, demonstrator: int = 0):
-    return load_or_create_demos(preset("smoke", task), cache_dir, make_log(quiet=True), demonstrator)[0]
+@pytest.fixture(scope="session")
+def halfcheetah_demo_pair(cache_dir):
+    """The real smoke-preset HalfCheetah demo sets of demonstrators 0 and 1, trained at once in two worker
+    processes (~1.5 minutes on 2 cores; the suite needs both)."""
+    config = preset("smoke", "halfcheetah")
+    return tuple(make_demo_sets([(config, 0), (config, 1)], cache_dir, jobs=2, quiet=True))
 
 
 @pytest.fixture(scope="session")
-def halfcheetah_demos(cache_dir):
-    """The real smoke-preset HalfCheetah demo set of demonstrator 0 (trains a PPO demonstrator, ~1 minute)."""
-    return _smoke_demos("halfcheetah", cache_dir)
+def halfcheetah_demos(halfcheetah_demo_pair):
+    """Demonstrator 0's smoke HalfCheetah demo set (a real PPO demonstrator)."""
+    return halfcheetah_demo_pair[0]
 
 
 @pytest.fixture(scope="session")
-def halfcheetah_demos_1(cache_dir):
-    """Demonstrator 1's smoke HalfCheetah demo set: what odd seeds learn from (another ~1 minute)."""
-    return _smoke_demos("halfcheetah", cache_dir, 1)
+def halfcheetah_demos_1(halfcheetah_demo_pair):
+    """Demonstrator 1's smoke HalfCheetah demo set: what odd seeds learn from."""
+    return halfcheetah_demo_pair[1]
 
 
 @pytest.fixture(scope="session")
 def breakout_demos(cache_dir):
     """The real smoke-preset Breakout demo set (tiny CNN PPO demonstrator)."""
-    return _smoke_demos("breakout", cache_dir)
+    return load_or_create_demos(preset("smoke", "breakout"), cache_dir, make_log(quiet=True), 0)[0]
 
 
 # ----------------------------------------------------------------------------
