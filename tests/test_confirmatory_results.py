@@ -1,29 +1,33 @@
 """The confirmatory run's committed rows (``results/confirmatory/small``) keep to its pre-specified plan.
 
 The plan (``analysis.toml`` there) was committed before any of these rows
-existed. A task's rows may be committed while its grid is in progress (the
-plan's report leaves such a task out until its cells are complete): then every
-recorded cell is a planned one with all its stages, and the task's demo sets
-are archived beside the rows (``demo_sets/``), so the grid resumes on any
-machine with ``demos restore`` and ``grid --skip-recorded``. A task not yet run
-has no run rows, and its demonstrators may still be being trained.
+existed. Every planned cell has its rows; the archived demo sets
+(``demo_sets/``) are the ones behind them; and every committed view of these
+rows (the plan's report, the leaderboard, Table 1) is what its documented
+command regenerates, byte for byte, and the README quotes them.
 """
 
+import re
+import shutil
 from pathlib import Path
 
 import pandas as pd
 import pytest
+from test_committed_results import assert_readme_quotes_table1
 
+from genil.cli import main as genil_main
 from genil.core.data import DemoSet
 from genil.pipeline import demonstrators
 from genil.pipeline.demo_archive import archive_dir
 from genil.views.analysis_plan import load_plan
+from paper_figures.__main__ import main as figures_main
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "results" / "confirmatory"
 PRESET = "small"
 SIX_METHODS = ("genil", "trex", "drex", "bc", "oracle", "random_reward")
 PILOT_DEMONSTRATORS = range(5)
+PROBES = ("probe_zero_vs_good", "probe_random_vs_good", "probe_alternating_vs_good")
 CROSSOVER_VARIANTS = tuple(f"genetic.crossover_step={k}" for k in (1, 3, 9, 27))
 
 
@@ -43,66 +47,57 @@ def test_the_plan_has_twenty_new_demonstrators_per_task(plan):
         assert len(seeds) == 20 and not set(seeds) & set(PILOT_DEMONSTRATORS), (task, seeds)
 
 
-def test_planned_demonstrators_are_the_first_twenty_that_pass_their_checks(plan, runs):
+def test_planned_demonstrators_are_the_first_twenty_that_pass_their_checks(plan):
     """A failed demonstrator is reported in the table and replaced by the next seed, never silently dropped."""
     table = demonstrators.summary(demonstrators.load(RESULTS, PRESET))
-    checked = set(table["task"])
-    assert set(runs["task"]) <= checked, "a task has run rows before its demonstrators were checked"
-    for task in checked:
+    assert set(table["task"]) == set(plan.tasks)
+    for task in plan.tasks:
         mine = table[table["task"] == task]
         passing = sorted(mine.loc[mine["ordered"] & mine["room_ok"], "demonstrator"].astype(int))
         failed = sorted(mine.loc[~(mine["ordered"] & mine["room_ok"]), "demonstrator"].astype(int))
         seeds = plan.demonstrators_of(task)
         tried = sorted(mine["demonstrator"].astype(int))
         assert tried == list(range(5, max(tried) + 1)), f"{task}: every seed tried from 5 on is reported"
-        if task in set(runs["task"]):
-            assert tuple(passing[:20]) == seeds, (task, passing, seeds)
-        else:  # still being trained: the passing ones so far begin the plan's list
-            assert tuple(passing[:20]) == seeds[:len(passing[:20])], (task, passing, seeds)
+        assert tuple(passing[:20]) == seeds, (task, passing, seeds)
         assert all(f < max(seeds) for f in failed), f"{task}: a failed demonstrator is replaced by a later seed"
 
 
-def _cells(plan, runs):
+def _cells(runs):
     """Per task with rows: {(method, demonstrator): stages} of its default runs."""
     default = runs[runs["variant"] == "default"]
     return {task: {(m, int(d)): set(rows["stage"]) for (m, d), rows in mine.groupby(["method", "demonstrator"])}
             for task, mine in default.groupby("task")}
 
 
-def _complete(plan, task, cells) -> bool:
-    return set(cells) == {(m, d) for m in SIX_METHODS for d in plan.demonstrators_of(task)}
-
-
-def test_every_recorded_cell_is_planned_and_has_its_stages_and_one_task_at_most_is_in_progress(plan, runs):
-    assert len(runs), "the confirmatory table has rows"
+def test_every_planned_cell_has_its_rows_and_stages_and_no_other_cell_has_any(plan, runs):
     assert (runs["seed"] == 0).all() and (runs["preset"] == PRESET).all()
     assert set(runs["variant"]) <= {"default", *CROSSOVER_VARIANTS}
-    in_progress = []
-    for task, cells in _cells(plan, runs).items():
-        for (method, demonstrator), stages in cells.items():
-            assert method in SIX_METHODS and demonstrator in plan.demonstrators_of(task), (task, method, demonstrator)
+    cells = _cells(runs)
+    assert set(cells) == set(plan.tasks)
+    for task, mine in cells.items():
+        assert set(mine) == {(m, d) for m in SIX_METHODS for d in plan.demonstrators_of(task)}, task
+        for (method, demonstrator), stages in mine.items():
             needed = {"policy"} if method in ("bc", "oracle") else {"extrapolation", "policy"}  # they learn no reward
             assert stages >= needed, (task, method, demonstrator, stages)
-        if not _complete(plan, task, cells):
-            in_progress.append(task)
-    assert len(in_progress) <= 1, f"finish one task's grid before the next: {in_progress}"
+    reward_rows = runs[(runs["variant"] == "default") & (runs["stage"] == "extrapolation")]
+    for (task, method, demonstrator), rows in reward_rows.groupby(["task", "method", "demonstrator"]):
+        assert set(PROBES) <= set(rows["metric"]), (task, method, demonstrator)
 
 
-def test_a_task_in_progress_has_its_demo_sets_archived_as_recorded(plan, runs):
-    """So the grid resumes elsewhere from the very demo sets behind its rows (a retrained demonstrator differs)."""
+def test_archived_demo_sets_are_the_recorded_demonstrators(plan):
+    """The archived demo sets (``demos restore`` puts them back in a cache) are the very ones behind the rows."""
     table = demonstrators.load(RESULTS, PRESET)
-    in_progress = [t for t, cells in _cells(plan, runs).items() if not _complete(plan, t, cells)]
-    if not in_progress:
-        pytest.skip("every task with rows is complete")
-    for task in in_progress:
-        for demonstrator in plan.demonstrators_of(task):
-            recorded = table[(table["task"] == task) & (table["demonstrator"] == demonstrator)]
-            (key,) = set(recorded["demos_key"])
-            demo_set = DemoSet.load(archive_dir(RESULTS, PRESET) / task / f"{key}.npz")
-            now = demonstrators.demonstrator_rows(PRESET, demo_set, plan_config(task).demos, demonstrator, key, "")
-            merged = recorded.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
-            assert len(merged) == len(recorded) == len(now), (task, demonstrator)
-            assert (merged["true_return"] == merged["true_return_archived"]).all(), (task, demonstrator)
+    archived = sorted(archive_dir(RESULTS, PRESET).glob("*/*.npz"))
+    assert archived, "the Hopper demo sets are archived beside the rows"
+    for path in archived:
+        task, key = path.parent.name, path.stem
+        recorded = table[(table["task"] == task) & (table["demos_key"] == key)]
+        (demonstrator,) = set(recorded["demonstrator"].astype(int))
+        assert demonstrator in plan.demonstrators_of(task), (task, demonstrator)
+        now = demonstrators.demonstrator_rows(PRESET, DemoSet.load(path), plan_config(task).demos, demonstrator, key, "")
+        merged = recorded.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
+        assert len(merged) == len(recorded) == len(now), (task, demonstrator)
+        assert (merged["true_return"] == merged["true_return_archived"]).all(), (task, demonstrator)
 
 
 def plan_config(task: str):
@@ -128,3 +123,75 @@ def test_every_ppo_model_of_the_confirmatory_run_has_its_training_curve(runs):
     curved = set(zip(curves["task"], curves["method"], curves["demonstrator"], curves["seed"], curves["model"],
                      strict=True))
     assert models and models <= curved, sorted(models - curved)[:5]
+
+
+VIEWS = [("results/confirmatory/small/LEADERBOARD.md",) * 2,
+         ("results/confirmatory/small/analysis_confirmatory.md",) * 2,
+         ("results/confirmatory/small/analysis_confirmatory.csv",) * 2,
+         ("paper_figures/confirmatory/small/table1_small.md",) * 2]
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory):
+    """The README's view commands for the confirmatory run, on a copy of its tables; the working folder."""
+    work = tmp_path_factory.mktemp("confirmatory")
+    shutil.copytree(RESULTS / PRESET, work / "results" / "confirmatory" / PRESET,
+                    ignore=shutil.ignore_patterns("ppo_curves.*", "demo_sets"))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(work)
+        common = ["--preset", PRESET, "--results-dir", "results/confirmatory"]
+        assert genil_main(["leaderboard", *common, "--quiet"]) == 0
+        assert genil_main(["compare", "--plan", *common, "--quiet"]) == 0
+        assert figures_main(["table1", *common, "--out", "paper_figures/confirmatory/small"]) == 0
+    return work
+
+
+@pytest.mark.parametrize("regenerated_path, committed_path", VIEWS)
+def test_committed_confirmatory_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
+    ours, committed = (regenerated / regenerated_path).read_text(), (ROOT / committed_path).read_text()
+    assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
+
+
+def _report_rows(path: Path) -> list[list[str]]:
+    """The cells of the main table of a plan report (rows starting with a backticked comparison)."""
+    return [[c.strip() for c in line.strip("|").split("|")] for line in path.read_text().split("\n\nSecondary")[0]
+            .splitlines() if line.startswith("| `")]
+
+
+def _results_section() -> str:
+    return (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
+
+
+def test_readme_verdicts_quote_the_confirmatory_report_with_the_pilot_beside_it(regenerated):
+    """Each row of the README's verdict table is the plan's row: means, diff [CI], Holm p, d_z, verdict; then the pilot's."""
+    pilot = {tuple(r[:3]): r for r in _report_rows(ROOT / "results" / PRESET / "analysis_pilot.md")}
+    readme = _results_section()
+    rows = _report_rows(regenerated / "results" / "confirmatory" / PRESET / "analysis_confirmatory.md")
+    assert len(rows) == 14
+    for row in rows:
+        against, metric, task, *_ = row
+        mean_a, mean_b, diff, ci, holm, dz, verdict = row[7], row[8], row[9], row[10], row[13], row[14], row[15]
+        old = pilot[(against, metric, task)]
+        quoted = (f"| {against} | {metric} | {task} | {mean_a} | {mean_b} | {diff} {ci} | {holm} | {dz} | {verdict} "
+                  f"| {old[9]} {old[10]}, {old[13]} |")
+        assert quoted in readme, f"README's verdict table lacks or misquotes: {quoted}"
+
+
+def test_readme_results_table_quotes_the_confirmatory_table1(regenerated):
+    table1 = regenerated / "paper_figures" / "confirmatory" / PRESET / "table1_small.md"
+    assert_readme_quotes_table1(table1.read_text(), _results_section().split("Table 1, the confirmatory run")[1])
+
+
+def test_readme_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated):
+    """The README's "<task> score, IQM" rows, the oracle's included (the calibration asked of the policy stage)."""
+    board = (regenerated / "results" / "confirmatory" / PRESET / "LEADERBOARD.md").read_text()
+    readme = _results_section().split("Table 1, the confirmatory run")[1].split("### The pilot")[0]
+    methods = ("genil", "trex", "drex", "bc", "oracle", "random_reward")
+    for task, label in (("halfcheetah", "HalfCheetah"), ("hopper", "Hopper")):
+        section = board.split(f"### {task}\n")[1].split("\n### ")[0]
+        rows = {cells[0 if cells[0].startswith("`") else 1]: cells
+                for cells in ([c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
+                              if line.startswith("| "))}
+        iqm = {m: float(rows[f"`{m}`"][4 if m in ("oracle", "random_reward") else 5]) for m in methods}
+        quoted = re.search(rf"^\| {label} score, IQM \|(.*)$", readme, re.M).group(1).split("|")
+        assert [float(c.replace("*", "").replace("−", "-")) for c in quoted[:6]] == [round(iqm[m], 2) for m in methods]
