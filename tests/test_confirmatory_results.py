@@ -128,21 +128,24 @@ def test_every_ppo_model_of_the_confirmatory_run_has_its_training_curve(runs):
 VIEWS = [("results/confirmatory/small/LEADERBOARD.md",) * 2,
          ("results/confirmatory/small/analysis_confirmatory.md",) * 2,
          ("results/confirmatory/small/analysis_confirmatory.csv",) * 2,
-         ("paper_figures/confirmatory/small/table1_small.md",) * 2]
+         ("paper_figures/confirmatory/small/table1_small.md",) * 2,
+         ("results/supplementary/small/LEADERBOARD.md",) * 2]
 
 
 @pytest.fixture(scope="module")
 def regenerated(tmp_path_factory):
     """The README's view commands for the confirmatory run, on a copy of its tables; the working folder."""
     work = tmp_path_factory.mktemp("confirmatory")
-    shutil.copytree(RESULTS / PRESET, work / "results" / "confirmatory" / PRESET,
-                    ignore=shutil.ignore_patterns("ppo_curves.*", "demo_sets"))
+    for name in ("confirmatory", "supplementary"):
+        shutil.copytree(ROOT / "results" / name / PRESET, work / "results" / name / PRESET,
+                        ignore=shutil.ignore_patterns("ppo_curves.*", "demo_sets"))
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(work)
         common = ["--preset", PRESET, "--results-dir", "results/confirmatory"]
         assert genil_main(["leaderboard", *common, "--quiet"]) == 0
         assert genil_main(["compare", "--plan", *common, "--quiet"]) == 0
         assert figures_main(["table1", *common, "--out", "paper_figures/confirmatory/small"]) == 0
+        assert genil_main(["leaderboard", "--preset", PRESET, "--results-dir", "results/supplementary", "--quiet"]) == 0
     return work
 
 
@@ -195,3 +198,18 @@ def test_readme_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated):
         iqm = {m: float(rows[f"`{m}`"][4 if m in ("oracle", "random_reward") else 5]) for m in methods}
         quoted = re.search(rf"^\| {label} score, IQM \|(.*)$", readme, re.M).group(1).split("|")
         assert [float(c.replace("*", "").replace("−", "-")) for c in quoted[:6]] == [round(iqm[m], 2) for m in methods]
+
+
+def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readme(regenerated, plan):
+    """Seeds 1-4 of Hopper's ``oracle`` on the planned demonstrators, in their own results dir (no verdict reads
+    them); the README quotes their leaderboard row."""
+    supplementary = pd.read_parquet(ROOT / "results" / "supplementary" / PRESET / "runs.parquet")
+    assert set(supplementary["task"]) == {"hopper"} and set(supplementary["method"]) == {"oracle"}
+    assert set(supplementary["seed"]) == {1, 2, 3, 4}
+    assert set(supplementary["demonstrator"]) == set(plan.demonstrators_of("hopper"))
+    board = (regenerated / "results" / "supplementary" / PRESET / "LEADERBOARD.md").read_text()
+    row = next(line for line in board.splitlines() if line.startswith("| `oracle` |")).split("|")
+    mean, ci, iqm, mean_return = row[2].strip(), row[3].strip(), row[5].strip(), row[10].strip()
+    readme = " ".join((ROOT / "README.md").read_text().split("a supplementary `oracle` shows")[1].split("\n## ")[0].split())
+    assert f"average a true return of {mean_return}" in readme
+    assert f"mean score is {iqm} (mean {mean} {ci})" in readme
