@@ -155,21 +155,18 @@ def test_committed_confirmatory_view_is_what_its_command_regenerates(regenerated
     assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
 
 
-def _report_rows(path: Path) -> list[list[str]]:
-    """The cells of the main table of a plan report (rows starting with a backticked comparison)."""
-    return [[c.strip() for c in line.strip("|").split("|")] for line in path.read_text().split("\n\nSecondary")[0]
-            .splitlines() if line.startswith("| `")]
-
-
 def _results_section() -> str:
     return (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
 
 
-def test_readme_verdicts_quote_the_confirmatory_report_with_the_pilot_beside_it(regenerated):
+def test_readme_verdicts_quote_the_confirmatory_report_with_the_pilot_beside_it(regenerated, markdown_tables):
     """Each row of the README's verdict table is the plan's row: means, diff [CI], Holm p, d_z, verdict; then the pilot's."""
-    pilot = {tuple(r[:3]): r for r in _report_rows(ROOT / "results" / PRESET / "analysis_pilot.md")}
+    def report_rows(path: Path) -> list[list[str]]:  # the report's first table: the plan's tests
+        return markdown_tables(path.read_text())[0][1:]
+
+    pilot = {tuple(r[:3]): r for r in report_rows(ROOT / "results" / PRESET / "analysis_pilot.md")}
     readme = _results_section()
-    rows = _report_rows(regenerated / "results" / "confirmatory" / PRESET / "analysis_confirmatory.md")
+    rows = report_rows(regenerated / "results" / "confirmatory" / PRESET / "analysis_confirmatory.md")
     assert len(rows) == 14
     for row in rows:
         against, metric, task, *_ = row
@@ -185,22 +182,26 @@ def test_readme_results_table_quotes_the_confirmatory_table1(regenerated):
     assert_readme_quotes_table1(table1.read_text(), _results_section().split("Table 1, the confirmatory run")[1])
 
 
-def test_readme_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated):
+def _calibration_rows(board: str, task: str, markdown_tables) -> dict[str, list[str]]:
+    """A leaderboard's ranked and calibration rows of ``task`` by method, the cells from "mean score" on."""
+    ranked, *calibration = markdown_tables(board.split(f"### {task}\n")[1].split("\n### ")[0])[:2]
+    rows = {r[1]: r[2:] for r in ranked[1:]}
+    rows.update({r[0]: r[1:] for table in calibration for r in table[1:]})
+    return rows
+
+
+def test_readme_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated, markdown_tables):
     """The README's "<task> score, IQM" rows, the oracle's included (the calibration asked of the policy stage)."""
     board = (regenerated / "results" / "confirmatory" / PRESET / "LEADERBOARD.md").read_text()
     readme = _results_section().split("Table 1, the confirmatory run")[1].split("### The pilot")[0]
-    methods = ("genil", "trex", "drex", "bc", "oracle", "random_reward")
     for task, label in (("halfcheetah", "HalfCheetah"), ("hopper", "Hopper")):
-        section = board.split(f"### {task}\n")[1].split("\n### ")[0]
-        rows = {cells[0 if cells[0].startswith("`") else 1]: cells
-                for cells in ([c.strip() for c in line.strip("|").split("|")] for line in section.splitlines()
-                              if line.startswith("| "))}
-        iqm = {m: float(rows[f"`{m}`"][4 if m in ("oracle", "random_reward") else 5]) for m in methods}
+        rows = _calibration_rows(board, task, markdown_tables)
+        iqm = [float(rows[f"`{m}`"][3]) for m in SIX_METHODS]  # "IQM score (demonstrators)"
         quoted = re.search(rf"^\| {label} score, IQM \|(.*)$", readme, re.M).group(1).split("|")
-        assert [float(c.replace("*", "").replace("−", "-")) for c in quoted[:6]] == [round(iqm[m], 2) for m in methods]
+        assert [float(c.replace("*", "").replace("−", "-")) for c in quoted[:6]] == [round(v, 2) for v in iqm]
 
 
-def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readme(regenerated, plan):
+def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readme(regenerated, plan, markdown_tables):
     """Seeds 1-4 of Hopper's ``oracle`` on the planned demonstrators, in their own results dir (no verdict reads
     them); the README quotes their leaderboard row."""
     supplementary = pd.read_parquet(ROOT / "results" / "supplementary" / PRESET / "runs.parquet")
@@ -208,8 +209,7 @@ def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readm
     assert set(supplementary["seed"]) == {1, 2, 3, 4}
     assert set(supplementary["demonstrator"]) == set(plan.demonstrators_of("hopper"))
     board = (regenerated / "results" / "supplementary" / PRESET / "LEADERBOARD.md").read_text()
-    row = next(line for line in board.splitlines() if line.startswith("| `oracle` |")).split("|")
-    mean, ci, iqm, mean_return = row[2].strip(), row[3].strip(), row[5].strip(), row[10].strip()
+    mean, ci, _, iqm, *_, mean_return = _calibration_rows(board, "hopper", markdown_tables)["`oracle`"][:9]
     readme = " ".join((ROOT / "README.md").read_text().split("a supplementary `oracle` shows")[1].split("\n## ")[0].split())
     assert f"average a true return of {mean_return}" in readme
     assert f"mean score is {iqm} (mean {mean} {ci})" in readme

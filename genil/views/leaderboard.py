@@ -74,8 +74,10 @@ def _iqm(x: np.ndarray) -> float:
     return float(iqm(x)) if x.size and np.isfinite(x).all() else np.nan
 
 
-def _score(units: pd.DataFrame, unit: str, rng: np.random.Generator) -> tuple[float, float, float]:
-    """``(estimate, low, high)`` of one cell's score from its runs ``units`` (columns ``demonstrator, value``).
+def _score(units: pd.DataFrame, per_demonstrator: np.ndarray, unit: str,
+           rng: np.random.Generator) -> tuple[float, float, float]:
+    """``(estimate, low, high)`` of one cell's score from its runs ``units`` (columns ``demonstrator, value``) and
+    their demonstrator means ``per_demonstrator`` (shape ``(n_demonstrators,)``).
 
     ``unit="demonstrator"``: the mean of the demonstrator means with a t-interval over demonstrators;
     ``"run"``: the IQM over runs with a percentile bootstrap over runs (seeds treated as independent).
@@ -84,7 +86,7 @@ def _score(units: pd.DataFrame, unit: str, rng: np.random.Generator) -> tuple[fl
     if unit == "run":
         low, high = bootstrap_ci(x, iqm, n_resamples=N_RESAMPLES, confidence=CONFIDENCE, seed=rng)
         return _iqm(x), low, high
-    estimate, low, high = t_interval(units.groupby("demonstrator")["value"].mean().to_numpy(np.float64), CONFIDENCE)
+    estimate, low, high = t_interval(per_demonstrator, CONFIDENCE)
     return float(estimate), float(low), float(high)
 
 
@@ -101,15 +103,15 @@ def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, cal
     for method in order_methods(runs.loc[runs["task"] == task, "method"]):
         mine = runs[(runs["task"] == task) & (runs["method"] == method)]
         units = unit_means(mine[(mine["stage"] == "policy") & (mine["metric"] == SCORE)])
-        estimate, low, high = _score(units, unit, make_rng("leaderboard", seed, preset, task, method))
+        per_demonstrator = units.groupby("demonstrator")["value"].mean().to_numpy(np.float64)
+        estimate, low, high = _score(units, per_demonstrator, unit, make_rng("leaderboard", seed, preset, task, method))
         second = calibrated.loc[(calibrated["task"] == task) & (calibrated["method"] == method), "calibrated"]
         mean_return = float(mine.loc[mine["metric"] == "return_mean", "value"].mean())
         corr = correlations.loc[(task, method)] if (task, method) in correlations.index else None
         cells = [fmt(float(corr[c])) if corr is not None else MISSING for c in BOARD_METRICS]
         nested = _nesting_cells(units) if len(units) else [MISSING] * 3
-        demonstrator_iqm = _iqm(units.groupby("demonstrator")["value"].mean().to_numpy(np.float64))
         entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high, unit=f"{unit}s"),
-                                           fmt(_iqm(second.to_numpy(np.float64)), 3), fmt(demonstrator_iqm, 3),
+                                           fmt(_iqm(second.to_numpy(np.float64)), 3), fmt(_iqm(per_demonstrator), 3),
                                            *nested, join_sorted(mine["demonstrator"].astype(int)), fmt(mean_return),
                                            *cells]))
     methods = [e for e in entries if e[1] not in CALIBRATION]
