@@ -28,30 +28,33 @@ from genil.core.reward.training import train_reward
 SPEARMAN_GAP = 0.05
 """Largest held-out Spearman gap between the devices still read as the same training."""
 
-RESULTS: dict[str, float] = {}
-
 
 @pytest.fixture(scope="module")
 def world() -> World:
     return World(SEED)
 
 
+def fit(world: World, device: str):
+    """(model, report, seconds) of the default reward training on ``device``, from the benchmark's seed."""
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    model, report = train_reward(world.ranked, world.pairs, "mlp", (17,), None, RewardConfig(),
+                                 np.random.default_rng(SEED), device=device)
+    return model, report, time.perf_counter() - started
+
+
+@pytest.fixture(scope="module")
+def cpu_spearman(world) -> float:
+    """The CPU's held-out Spearman, which the GPU run is compared with (trained here, whatever ran before)."""
+    return world.spearman(fit(world, "cpu")[0])
+
+
 @pytest.mark.parametrize("device", ["cpu", "cuda"])
-def test_reward_learning_per_device(benchmark, world, device):
+def test_reward_learning_per_device(benchmark, world, device, request):
     if device == "cuda" and not torch.cuda.is_available():
         pytest.skip("torch sees no CUDA GPU")
-    torch.set_num_threads(1)
-    config = RewardConfig()
-
-    def fit():
-        started = time.perf_counter()
-        model, report = train_reward(world.ranked, world.pairs, "mlp", (17,), None, config,
-                                     np.random.default_rng(SEED), device=device)
-        return model, report, time.perf_counter() - started
-
-    model, report, seconds = benchmark.pedantic(fit, rounds=1, iterations=1)
+    model, report, seconds = benchmark.pedantic(fit, args=(world, device), rounds=1, iterations=1)
     spearman = world.spearman(model)
-    RESULTS[device] = spearman
     epochs = [r.seconds for r in report.records]
     benchmark.extra_info.update({"device": device, "precision": report.precision, "epoch_seconds": epochs,
                                  "seconds": round(seconds, 2), "heldout_spearman": round(spearman, 4),
@@ -59,5 +62,6 @@ def test_reward_learning_per_device(benchmark, world, device):
     print(f"\nreward learning on {device}: {np.mean(epochs):.2f} s per epoch, {seconds:.1f} s in all, "
           f"held-out Spearman {spearman:.3f} ({report.precision})")
     assert all(p.device.type == "cpu" for p in model.parameters()), "the trained model comes back on the CPU"
-    if device == "cuda" and "cpu" in RESULTS:
-        assert abs(spearman - RESULTS["cpu"]) < SPEARMAN_GAP, RESULTS
+    if device == "cuda":
+        reference = request.getfixturevalue("cpu_spearman")
+        assert abs(spearman - reference) < SPEARMAN_GAP, (spearman, reference)

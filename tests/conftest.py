@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
+import subprocess
 import tempfile
 from pathlib import Path
 from typing import NamedTuple
@@ -82,6 +85,25 @@ def postgres():
     watchdog.terminate()
     watchdog.wait()
     shutil.rmtree(directory.parent, ignore_errors=True)
+
+
+@pytest.fixture
+def processes():
+    """``processes(command, **popen_kwargs)``: a ``subprocess.Popen`` in a session of its own, which is killed with
+    every process it started (SIGKILL to its process group) when the test ends, whether it passed or failed."""
+    started: list[subprocess.Popen] = []
+
+    def spawn(command: list[str], **kwargs) -> subprocess.Popen:
+        process = subprocess.Popen(command, start_new_session=True, **kwargs)
+        started.append(process)
+        return process
+
+    yield spawn
+    for process in started:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(process.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(timeout=30)
 
 
 @pytest.fixture(scope="session")

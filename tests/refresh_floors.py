@@ -4,21 +4,20 @@ Never run by the test suite. Usage, from the repository root::
 
     python tests/refresh_floors.py                 # measure 20 seeds, print old vs new floors
     python tests/refresh_floors.py --write         # ... and rewrite tests/regression_floors.toml and .md
-    python tests/refresh_floors.py --seeds 30 --sd-multiplier 3
+    python tests/refresh_floors.py --fixtures hopper_small --methods genil   # a dry run of one pair
     python tests/refresh_floors.py --regenerate-fixtures [--write]
                                                    # re-record tests/data/*.npz with `python -m genil demos`,
                                                    # compare contents, and (with --write) replace changed ones and
                                                    # tests/data/manifest.json; refresh the floors afterwards
 
-For every guarded (task, method) (each committed fixture x each learned-reward
-method; ``--tasks`` / ``--methods`` narrow a dry run) each seed 0..N-1 is a
-fresh run on the committed fixture through :func:`genil.pipeline.runner.execute`; the
-floor of each metric is ``min(mean - max(k * sd, min_margin), lowest value)``
-over the seeds (sample sd, ddof=1; k = ``--sd-multiplier``, default 3; ``--min-margin``,
-default 0.05), rounded down to 3 decimals. Each sabotage of
-``regression_guard.SABOTAGES`` is measured at the guard seed; a metric that no
-sabotage pushes a margin below its floor is dropped (listed with the reason).
-Files are written atomically. ~1 minute on one core.
+For every guarded (fixture, method) (each committed fixture x each learned-reward
+method) each seed 0..N-1 is a fresh run on the committed fixture through
+:func:`genil.pipeline.runner.execute`; the floor of each metric is
+``min(mean - max(k * sd, min_margin), lowest value)`` over the seeds (sample sd,
+ddof=1; k and min_margin are pinned in ``regression_guard``), rounded down to 3
+decimals. Each sabotage that applies to the method is measured at the guard
+seed; a metric that no sabotage pushes a margin below its floor is dropped
+(listed with the reason). Files are written atomically. ~15 minutes on one core.
 """
 
 from __future__ import annotations
@@ -47,9 +46,9 @@ from genil.infra.provenance import code_version  # noqa: E402
 from genil.infra.store import atomic_write, file_sha256, write_json  # noqa: E402
 from genil.pipeline.demos import DEMOS_CODE_VERSION, demos_key  # noqa: E402
 
-#: Smallest allowed gap between a floor and the measured mean (some sd are ~0, e.g. T-REX's 100% pair accuracy).
-DEFAULT_MIN_MARGIN = 0.05
 DEFAULT_SEEDS = 20
+SABOTAGE_SEEDS = 5
+"""Each sabotage is measured at seeds 0..4 (the guard seed among them) and proves a band only at all five."""
 ROOT = guard.TESTS_DIR.parent
 TABLE = guard.TESTS_DIR / "regression_floors.md"
 
@@ -57,72 +56,74 @@ TABLE = guard.TESTS_DIR / "regression_floors.md"
 # ----------------------------------------------------------------------------- floors
 
 
-def measure_pair(task: str, method: str, seeds, k: float, min_margin: float, guard_seed: int, log) -> tuple[dict, dict]:
-    """(floors, dropped) of one (task, method): every guarded metric over ``seeds``, plus each sabotage at the guard seed.
+def measure_pair(name: str, method: str, seeds, sabotage_seeds, log) -> tuple[dict, dict]:
+    """(bands, dropped) of one (fixture, method): every guarded metric over ``seeds``, each sabotage over ``sabotage_seeds``.
 
-    A metric keeps its floor only if some sabotage lands ``margin`` below it; otherwise it is dropped,
-    with its values and the reason.
+    A metric keeps its band only if some sabotage of the method lands ``margin`` outside it; otherwise it is
+    dropped, with its values and the reason.
     """
-    metrics = guard.GUARDED_METRICS[task]
+    metrics = guard.GUARDED[name][method]
     per_seed = []
     for seed in seeds:
         started = time.perf_counter()
-        per_seed.append(guard.measure(task, method, seed))
-        log(f"{task}/{method} seed {seed}: " + ", ".join(f"{m} {per_seed[-1][m]:.3f}" for m in metrics)
+        per_seed.append(guard.measure(name, method, seed))
+        log(f"{name}/{method} seed {seed}: " + ", ".join(f"{m} {per_seed[-1][m]:.3f}" for m in metrics)
             + f" ({time.perf_counter() - started:.1f}s)")
-    entry = {m: guard.floor_of([s[m] for s in per_seed], k, min_margin) for m in metrics}
-    for name, sabotage in guard.SABOTAGES.items():
-        with sabotage():
-            broken = guard.measure(task, method, guard_seed)
-        log(f"{task}/{method} seed {guard_seed} sabotaged ({name}): " + ", ".join(f"{m} {broken[m]:.3f}" for m in metrics))
+    entry = {m: guard.band_of([s[m] for s in per_seed]) for m in metrics}
+    for sabotage in guard.sabotages_of(method):
+        broken = []
+        for seed in sabotage_seeds:
+            with guard.SABOTAGES[sabotage].make():
+                broken.append(guard.measure(name, method, seed))
+            log(f"{name}/{method} seed {seed} sabotaged ({sabotage}): " + ", ".join(f"{m} {broken[-1][m]:.3f}" for m in metrics))
         for m in metrics:
-            entry[m][f"sabotaged_{name}"] = float(broken[m])
-    floors, dropped = {}, {}
+            entry[m][f"sabotaged_{sabotage}"] = [float(b[m]) for b in broken]
+    bands, dropped = {}, {}
     for m, fields in entry.items():
-        fields["proven_by"] = guard.proving_sabotages(fields)
+        fields["proven_by"] = guard.proving_sabotages(method, fields)
+        fields["tripped_by"] = guard.tripping_sabotages(method, fields)
         if fields["proven_by"]:
-            floors[m] = fields
+            bands[m] = fields
         else:
-            closest = min(guard.SABOTAGES, key=lambda n: fields[f"sabotaged_{n}"])
-            fields["reason"] = (f"no sabotage lands {fields['margin']:.3f} below the floor {fields['floor']:.3f} "
-                                f"(mean {fields['mean']:.3f}, sd {fields['sd']:.3f}); lowest: {closest} "
-                                f"{fields[f'sabotaged_{closest}']:.3f}")
+            shown = ", ".join(f"{n} {min(guard.distance_outside(v, fields) for v in fields[f'sabotaged_{n}']):+.3f}"
+                              for n in guard.sabotages_of(method))
+            fields["reason"] = (f"no sabotage lands {fields['margin']:.3f} outside the band [{fields['floor']:.3f}, "
+                                f"{fields['ceiling']:.3f}] at every sabotage seed (mean {fields['mean']:.3f}, sd "
+                                f"{fields['sd']:.3f}); least distance outside: {shown}")
             dropped[m] = fields
-    return floors, dropped
+    return bands, dropped
 
 
 HEADER = """\
 # Extrapolation regression floors, read by tests/test_regression_guard.py (never written by a test).
 # Written by tests/refresh_floors.py, with the table tests/regression_floors.md (a view of this file).
 #
-# What is guarded: every task with a committed fixture (tests/data/manifest.json) x every method with a
-# learned reward (genil.configuration.registry: a `reward` section, calibration rows excluded); per task the metrics
-# regression_guard.GUARDED_METRICS: held-out (unseen-trajectory) Spearman and Kendall correlation of
-# learned vs true return (on Hopper also partial_spearman_length, since there survival length alone
-# predicts return), and heldout_pair_accuracy, the reward learner's accuracy on its own held-out snippet
-# pairs (fit.json), scored against the true labels. Each is measured by a fresh run of the production path
-# (genil.pipeline.runner.execute, --preset smoke, stage extrapolation) on the committed demo fixture
-# tests/data/<task>_smoke_demos.npz. CI runs seed `guard_seed`.
+# What is guarded: regression_guard.GUARDED, fixture (tests/data/manifest.json: <task>_<preset>) -> method ->
+# metrics, every learned-reward method on each task: correlations of learned vs true return on the unseen
+# trajectories (on Hopper's small fixture only the length-controlled ones, since there counting steps ranks the
+# trajectories about as well as any reward), and heldout_pair_accuracy, the reward learner's accuracy on its own
+# held-out snippet pairs (fit.json), scored against the true labels. Each is measured by a fresh run of the production
+# path (genil.pipeline.runner.execute at the fixture's preset, stage extrapolation) on the committed demo set.
+# CI runs seed `guard_seed`.
 #
-# How each floor was set: the metric was measured at every seed in measured_seeds (a seed changes the GA,
+# How each band was set: the metric was measured at every seed in measured_seeds (a seed changes the GA,
 # snippet sampling, net initialisation and shuffling; CPU float differences act like a small change of
-# seed). margin = max(k * sd, min_margin), sample sd (ddof=1), k = {k}, min_margin = {m};
-# floor = min(mean - margin, lowest seed value), rounded down to 3 decimals. A code change that only
-# reshuffles random streams stays above the floor unless it lands > {k} sd below the mean (or below every
-# measured seed); min_margin keeps near-zero sds from making floors that any harmless change trips. `values` are the per-seed values, unrounded: the tests recompute
-# every floor from them, so a floor edited by hand (loosened) fails.
+# seed). margin = max(k * sd, min_margin), sample sd (ddof=1), k = {k}, min_margin = {m} (pinned in
+# regression_guard.py and the tests); floor = min(mean - margin, lowest seed value), ceiling = max(mean + margin,
+# highest seed value), rounded outward to 3 decimals. The floor says the method still learns what it learned, the
+# ceiling that it still behaves as it did. `values` are the per-seed values, unrounded: the tests recompute
+# every band from them, so a band edited by hand (loosened) fails.
 #
-# How each floor is proven: sabotaged_<name> is the metric of the same run at guard_seed with the learner
-# broken (regression_guard.SABOTAGES): flipped_labels (the loss reads every pair's label inverted),
-# shuffled_ranks (trajectory ranks deranged), zero_learning_rate (Adam at lr 0: the net stays at its
-# initialisation). proven_by lists the sabotages whose value lies at least `margin` below the floor;
-# every floor has one, and tests/test_regression_guard.py re-runs each of them and asserts that exactly
-# those metrics trip, by that margin. A metric no sabotage can push that far below is not guarded: it is
-# listed under [dropped.<task>.<method>.<metric>] with its values and the reason (D-REX's correlations:
-# at smoke size its noise-ranked rollouts give a reward anti-correlated with the true return on
-# HalfCheetah, and one whose sign changes with the seed on Hopper, so no floor both holds and is tripped).
-# Note zero_learning_rate: an untrained reward net can correlate strongly with the true return (its summed
-# output tracks how vigorous the states are, with a random sign), so it proves only accuracy floors.
+# How each band is proven: sabotaged_<name> are the metric's values at sabotage_seeds with one defining step
+# broken (regression_guard.SABOTAGES, each for the methods it applies to). proven_by lists the sabotages whose
+# values all lie at least `margin` outside the band (so that the proof holds at the guard seed on another CPU,
+# which moves a value about as a change of seed would); every band has one, and tests/test_regression_guard.py re-runs
+# each sabotage and asserts that exactly the bands it proves trip, each by at least its margin. A metric no
+# sabotage pushes that far out is not guarded: it is listed under [dropped.<fixture>.<method>.<metric>]
+# with its values and the reason.
+#
+# measured_sources are the files a guarded run executes; measured_source_sha256 is their hash. A change to any
+# of them fails tests/test_regression_guard.py until the floors are re-measured.
 #
 # Refresh (prints old vs new; writes only with --write):  python tests/refresh_floors.py [--seeds {n}] --write
 """
@@ -145,19 +146,39 @@ def render(data: dict) -> str:
     lines = HEADER.format(k=data["sd_multiplier"], m=data["min_margin"], n=DEFAULT_SEEDS).splitlines()
     lines.append("")
     lines += [f"{name} = {toml_value(data[name])}" for name in (
-        "version", "preset", "guard_seed", "sd_multiplier", "min_margin", "measured_seeds", "measured_code_version",
-        "measured_source_sha256", "measured_on", "measured_packages")]
-    for section in ("floors", "dropped"):
-        for task, methods in data[section].items():
+        "version", "guard_seed", "sabotage_seeds", "sd_multiplier", "min_margin", "measured_seeds", "measured_code_version",
+        "measured_source_sha256", "measured_sources", "measured_on", "measured_packages")]
+    for section in ("bands", "dropped"):
+        for name, methods in data[section].items():
             for method, metrics in methods.items():
                 for metric, fields in metrics.items():
-                    lines += ["", f"[{section}.{task}.{method}.{metric}]"]
-                    lines += [f"{name} = {toml_value(v)}" for name, v in fields.items()]
+                    lines += ["", f"[{section}.{name}.{method}.{metric}]"]
+                    lines += [f"{key} = {toml_value(v)}" for key, v in fields.items()]
     return "\n".join(lines) + "\n"
 
 
+def sabotage_table(data: dict) -> list[str]:
+    """Markdown rows: each floor with each sabotage that proves it (floor, seed mean, margin, sabotaged value, gap)."""
+    lines = [
+        "| fixture | method | metric | band | mean ± sd (seeds) | margin | sabotage | sabotaged values | least outside by |",
+        "| --- | --- | --- | ---: | ---: | ---: | --- | ---: | ---: |",
+    ]
+    for name, methods in data["bands"].items():
+        for method, metrics in methods.items():
+            for metric, f in metrics.items():
+                for sabotage in [*f["proven_by"], *f["tripped_by"]]:
+                    values = f[f"sabotaged_{sabotage}"]
+                    side = "below" if values[0] < f["floor"] else "above"
+                    kind = "" if sabotage in f["proven_by"] else " (trips, < margin)"
+                    lines.append(f"| {name} | {method} | {metric} | [{f['floor']:.3f}, {f['ceiling']:.3f}] | "
+                                 f"{f['mean']:.3f} ± {f['sd']:.3f} ({len(f['values'])}) | {f['margin']:.3f} | "
+                                 f"{sabotage}{kind} | {min(values):.3f} – {max(values):.3f} | "
+                                 f"{min(guard.distance_outside(v, f) for v in values):.3f} {side} |")
+    return lines
+
+
 def render_table(data: dict) -> str:
-    """tests/regression_floors.md: each floor with each sabotage that proves it, then the dropped metrics."""
+    """tests/regression_floors.md: the sabotage table, then the metrics no sabotage proves."""
     n = len(data["measured_seeds"])
     lines = [
         "# Extrapolation regression floors and the sabotages that prove them",
@@ -165,55 +186,43 @@ def render_table(data: dict) -> str:
         "Generated by `python tests/refresh_floors.py --write` from `tests/regression_floors.toml` (how each",
         "floor was set is written there); `tests/test_regression_guard.py` checks this table is that file's view.",
         f"Floor = min(mean - margin, lowest seed) over {n} seeds, margin = max({data['sd_multiplier']} sd, {data['min_margin']});",
-        f"each sabotage is a run at seed {data['guard_seed']} with the learner broken, and proves the floor when",
-        "the metric lands at least one margin below it (gap = floor - tripped value, also in seed sd).",
+        f"each sabotage is run at seeds {data['sabotage_seeds']} with one defining step broken, and proves the band when",
+        "the metric lands at least one margin outside it at every one of them (CI reruns seed "
+        f"{data['guard_seed']}); one marked \"trips\" lands outside at every seed, by less than the margin at some.",
         "",
-        "| task | method | metric | floor | mean | sd | seeds | margin | sabotage | tripped value | gap | gap / sd |",
-        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |",
+        *sabotage_table(data),
+        "",
+        "Sabotages: " + "; ".join(f"`{name}`: {s.what}" for name, s in guard.SABOTAGES.items()) + ".",
+        "",
+        "Not guarded (no sabotage lands a margin outside a band that holds):",
+        "",
+        "| fixture | method | metric | mean | sd | would-be band | reason |",
+        "| --- | --- | --- | ---: | ---: | ---: | --- |",
     ]
-    for task, methods in data["floors"].items():
+    for name, methods in data["dropped"].items():
         for method, metrics in methods.items():
             for metric, f in metrics.items():
-                for name in f["proven_by"]:
-                    value = f[f"sabotaged_{name}"]
-                    gap = f["floor"] - value
-                    per_sd = f"{gap / f['sd']:.0f}" if f["sd"] > 0 else "∞"
-                    lines.append(f"| {task} | {method} | {metric} | {f['floor']:.3f} | {f['mean']:.3f} | {f['sd']:.3f} | "
-                                 f"{len(f['values'])} | {f['margin']:.3f} | {name} | {value:.3f} | {gap:.3f} | {per_sd} |")
-    lines += ["", "Not guarded (no sabotage lands a margin below a floor that holds):", "",
-              "| task | method | metric | mean | sd | would-be floor | reason |", "| --- | --- | --- | ---: | ---: | ---: | --- |"]
-    for task, methods in data["dropped"].items():
-        for method, metrics in methods.items():
-            for metric, f in metrics.items():
-                lines.append(f"| {task} | {method} | {metric} | {f['mean']:.3f} | {f['sd']:.3f} | {f['floor']:.3f} | {f['reason']} |")
+                lines.append(f"| {name} | {method} | {metric} | {f['mean']:.3f} | {f['sd']:.3f} | "
+                             f"[{f['floor']:.3f}, {f['ceiling']:.3f}] | {f['reason']} |")
     return "\n".join(lines) + "\n"
 
 
 def print_diff(old: dict | None, new: dict) -> None:
-    print(f"{'task/method':<20} {'metric':<24} {'old floor':>9} {'new floor':>9} {'change':>8}   mean ± sd (seeds)   proven by")
-    for section in ("floors", "dropped"):
-        for task, methods in new[section].items():
+    print(f"{'fixture/method':<24} {'metric':<24} {'old floor':>9} {'new floor':>9} {'change':>8}   mean ± sd (seeds)   proven by")
+    for section in ("bands", "dropped"):
+        for name, methods in new[section].items():
             for method, metrics in methods.items():
                 for metric, fields in metrics.items():
                     try:
-                        before = float(old["floors"][task][method][metric]["floor"])  # type: ignore[index]
+                        before = float(old["bands"][name][method][metric]["floor"])  # type: ignore[index]
                     except (KeyError, TypeError):
                         before = None
-                    now = f"{fields['floor']:>9.3f}" if section == "floors" else f"{'dropped':>9}"
+                    now = f"{fields['floor']:>9.3f}" if section == "bands" else f"{'dropped':>9}"
                     change = "new" if before is None else "" if section == "dropped" else f"{fields['floor'] - before:+.3f}"
-                    proof = ", ".join(f"{n} {fields[f'sabotaged_{n}']:.2f}" for n in fields["proven_by"]) or fields["reason"]
-                    print(f"{task + '/' + method:<20} {metric:<24} {'-' if before is None else f'{before:.3f}':>9} {now} "
+                    proof = ", ".join(f"{n} {min(fields[f'sabotaged_{n}']):.2f}..{max(fields[f'sabotaged_{n}']):.2f}"
+                                      for n in fields["proven_by"]) or fields["reason"]
+                    print(f"{name + '/' + method:<24} {metric:<24} {'-' if before is None else f'{before:.3f}':>9} {now} "
                           f"{change:>8}   {fields['mean']:.3f} ± {fields['sd']:.3f} ({len(fields['values'])})   {proof}")
-
-
-def source_hash() -> str:
-    """sha256 over genil/ and baselines/ sources: tells whether the code changed since the floors were measured."""
-    import hashlib
-
-    digest = hashlib.sha256()
-    for path in sorted([*ROOT.glob("genil/**/*.py"), *ROOT.glob("baselines/**/*.py")]):
-        digest.update(f"{path.relative_to(ROOT)}\0{file_sha256(path)}\n".encode())
-    return digest.hexdigest()[:16]
 
 
 def packages() -> str:
@@ -224,19 +233,23 @@ def packages() -> str:
 # ----------------------------------------------------------------------------- fixtures
 
 
-def manifest_entry(task: str, path: Path, command: str, generated_by: str) -> dict:
+def demos_command(entry: dict) -> str:
+    return f"python -m genil demos --task {entry['task']} --preset {entry['preset']} --demo-seeds {entry['demo_seed']} --cache-dir <tmp>"
+
+
+def manifest_entry(old: dict, path: Path, generated_by: str) -> dict:
+    """The manifest entry of the demo file ``path`` made for fixture entry ``old`` (task, preset, demo_seed kept)."""
     from genil.core.data import DemoSet
 
     demo_set = DemoSet.load(path)
-    config = preset(guard.PRESET, task)
-    return {
-        "file": path.name,
+    task, preset_name, demo_seed = old["task"], old["preset"], old["demo_seed"]
+    entry = {key: old[key] for key in ("task", "preset", "demo_seed", "file", "why") if key in old}
+    entry.update({
         "bytes": path.stat().st_size,
         "sha256": file_sha256(path),
-        "command": command,
-        "demos_key": demos_key(get_task(task), config.demos, guard.DEMONSTRATORS[task]),
+        "command": demos_command(old),
+        "demos_key": demos_key(get_task(task), preset(preset_name, task).demos, demo_seed),
         "demos_code_version": DEMOS_CODE_VERSION,
-        "demo_seed": guard.DEMONSTRATORS[task],
         "seeds_note": "demonstrator PPO: env seed derive_seed('demonstrator', task, demo_seed), each segment of "
                       "checkpoint_every updates re-seeded with derive_seed('demonstrator', task, demo_seed, first update "
                       "of the segment); rollout seed per checkpoint = derive_seed('rollout', task, demo_seed, checkpoint)",
@@ -248,7 +261,8 @@ def manifest_entry(task: str, path: Path, command: str, generated_by: str) -> di
         "good": {"checkpoint": demo_set.trajectories[demo_set.good].checkpoint,
                  "return": round(demo_set.trajectories[demo_set.good].episode_return, 3)},
         "unseen": len(demo_set.unseen),
-    }
+    })
+    return dict(sorted(entry.items()))
 
 
 def same_content(a: Path, b: Path) -> bool:
@@ -271,36 +285,33 @@ def same_content(a: Path, b: Path) -> bool:
     return True
 
 
-def regenerate_fixtures(tasks, write: bool, log) -> int:
-    """Record each task's demos afresh in a temporary cache; compare with (and optionally replace) the fixtures."""
-    old = guard.manifest() if guard.MANIFEST.is_file() else {"fixtures": {}}
-    fixtures = dict(old.get("fixtures", {}))
+def regenerate_fixtures(names, write: bool, log) -> int:
+    """Record each fixture's demos afresh in a temporary cache; compare with (and optionally replace) the committed file."""
+    fixtures = dict(guard.manifest()["fixtures"])
     changed = 0
     with tempfile.TemporaryDirectory(prefix="genil-fixtures-") as tmp:
-        for task in tasks:
-            command = (f"python -m genil demos --task {task} --preset {guard.PRESET} --demo-seeds {guard.DEMONSTRATORS[task]} "
-                       "--cache-dir <tmp>")
-            log(f"{task}: {command}")
-            subprocess.run([sys.executable, "-m", "genil", "demos", "--task", task, "--preset", guard.PRESET,
-                            "--demo-seeds", str(guard.DEMONSTRATORS[task]), "--cache-dir", str(Path(tmp) / "cache"),
+        for name in names:
+            old = fixtures[name]
+            log(f"{name}: {demos_command(old)}")
+            subprocess.run([sys.executable, "-m", "genil", "demos", "--task", old["task"], "--preset", old["preset"],
+                            "--demo-seeds", str(old["demo_seed"]), "--cache-dir", str(Path(tmp) / "cache"),
                             "--results-dir", str(Path(tmp) / "results"), "--quiet"], check=True, cwd=ROOT)
-            made = next((Path(tmp) / "cache" / "demos" / task).glob("*/demos.npz"))
-            entry = manifest_entry(task, made, command, code_version())
-            committed = guard.DATA_DIR / f"{task}_{guard.PRESET}_demos.npz"
+            made = next((Path(tmp) / "cache" / "demos" / old["task"]).glob(f"{old['demos_key']}*/demos.npz"), None)
+            made = made or next((Path(tmp) / "cache" / "demos" / old["task"]).glob("*/demos.npz"))
+            entry = manifest_entry(old, made, code_version())
+            committed = guard.DATA_DIR / old["file"]
             same = committed.is_file() and same_content(made, committed)
             changed += not same
-            print(f"{task}: recorded {entry['sha256'][:16]}… ({entry['bytes']} bytes) — "
+            print(f"{name}: recorded {entry['sha256'][:16]}… ({entry['bytes']} bytes) — "
                   + ("same arrays and header as the committed fixture (only the recording time differs); kept"
                      if same else "DIFFERS from the committed fixture"))
             if write and not same:
-                target = guard.DATA_DIR / f"{task}_{guard.PRESET}_demos.npz"
-                atomic_write(target, lambda t, made=made: shutil.copyfile(made, t))
-                target.chmod(0o644)
-                entry["file"] = target.name
-                fixtures[task] = entry
+                atomic_write(committed, lambda t, made=made: shutil.copyfile(made, t))
+                committed.chmod(0o644)
+                fixtures[name] = entry
     if write and changed:
-        write_json(guard.MANIFEST, {"format": "genil-test-fixtures", "version": 1, "fixtures": fixtures})
-        print(f"wrote {guard.MANIFEST}; now refresh the floors: python tests/refresh_floors.py --write")
+        write_json(guard.MANIFEST, {"format": "genil-test-fixtures", "version": 2, "fixtures": fixtures})
+        print(f"wrote {guard.MANIFEST}; now refresh the floors: {guard.REMEASURE}")
     return 0
 
 
@@ -310,15 +321,17 @@ def regenerate_fixtures(tasks, write: bool, log) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=DEFAULT_SEEDS,
-                        help=f"seeds 0..N-1 measured per (task, method) (default {DEFAULT_SEEDS}, at least 10)")
-    parser.add_argument("--sd-multiplier", type=float, default=None, help="k in floor = mean - k*sd (default: file's, else 3)")
-    parser.add_argument("--min-margin", type=float, default=None,
-                        help=f"smallest mean - floor gap (default: file's, else {DEFAULT_MIN_MARGIN})")
-    parser.add_argument("--tasks", nargs="+", default=None)
-    parser.add_argument("--methods", nargs="+", default=None)
+                        help=f"seeds 0..N-1 measured per (fixture, method) (default {DEFAULT_SEEDS}, at least 10)")
+    parser.add_argument("--fixtures", nargs="+", default=None, help="measure only these fixtures (a dry run)")
+    parser.add_argument("--methods", nargs="+", default=None, help="measure only these methods (a dry run)")
     parser.add_argument("--write", action="store_true", help="write the new floors (or fixtures) instead of only printing")
     parser.add_argument("--regenerate-fixtures", action="store_true", help="re-record tests/data/*.npz instead of floors")
+    parser.add_argument("--readme-table", action="store_true",
+                        help="print the README's sabotage table from the floors file (paste it between its markers)")
     args = parser.parse_args(argv)
+    if args.readme_table:
+        print("\n".join(sabotage_table(guard.load_floors())))
+        return 0
 
     import torch
 
@@ -329,39 +342,40 @@ def main(argv=None) -> int:
 
     old = guard.load_floors() if guard.FLOORS.is_file() else None
     if args.regenerate_fixtures:
-        return regenerate_fixtures(args.tasks or list(guard.manifest()["fixtures"]), args.write, log)
+        return regenerate_fixtures(args.fixtures or guard.fixture_names(), args.write, log)
     if args.seeds < 10:
         parser.error("--seeds must be >= 10: the floors rest on the seed-to-seed sd")
     guarded = guard.guarded_pairs()
-    pairs = [(t, m) for t, m in guarded if (not args.tasks or t in args.tasks) and (not args.methods or m in args.methods)]
-    k = args.sd_multiplier if args.sd_multiplier is not None else float((old or {}).get("sd_multiplier", 3.0))
-    min_margin = args.min_margin if args.min_margin is not None else float((old or {}).get("min_margin", DEFAULT_MIN_MARGIN))
+    pairs = [(f, m) for f, m in guarded if (not args.fixtures or f in args.fixtures) and (not args.methods or m in args.methods)]
+    if args.write and pairs != guarded:
+        parser.error("--write needs every guarded (fixture, method): drop --fixtures / --methods")
     guard_seed = int((old or {}).get("guard_seed", 0))
+    sabotage_seeds = list(range(SABOTAGE_SEEDS))
     new = {
         "version": int((old or {}).get("version", 0)) + 1,
-        "preset": guard.PRESET,
         "guard_seed": guard_seed,
-        "sd_multiplier": k,
-        "min_margin": min_margin,
+        "sabotage_seeds": sabotage_seeds,
+        "sd_multiplier": guard.SD_MULTIPLIER,
+        "min_margin": guard.MIN_MARGIN,
         "measured_seeds": list(range(args.seeds)),
         "measured_code_version": code_version(),
-        "measured_source_sha256": source_hash(),
-        "measured_on": f"{time.strftime('%Y-%m-%d')}, {platform.machine()}, python {platform.python_version()}",
+        "measured_on": f"{time.strftime('%Y-%m-%d')}, {platform.machine()}, {platform.processor() or 'cpu'}, "
+                       f"python {platform.python_version()}",
         "measured_packages": packages(),
-        "floors": {},
+        "bands": {},
         "dropped": {},
     }
-    for task, method in pairs:
-        floors, dropped = measure_pair(task, method, range(args.seeds), k, min_margin, guard_seed, log)
-        for section, entry in (("floors", floors), ("dropped", dropped)):
+    for name, method in pairs:
+        bands, dropped = measure_pair(name, method, range(args.seeds), sabotage_seeds, log)
+        for section, entry in (("bands", bands), ("dropped", dropped)):
             if entry:
-                new[section].setdefault(task, {})[method] = entry
+                new[section].setdefault(name, {})[method] = entry
+    new["measured_sources"] = guard.guarded_sources()
+    new["measured_source_sha256"] = guard.sources_hash(new["measured_sources"])
     if old and old.get("measured_source_sha256") not in (None, new["measured_source_sha256"]):
         print(f"sources changed since the last measurement ({old['measured_source_sha256']} -> {new['measured_source_sha256']})")
     print_diff(old, new)
     if args.write:
-        if pairs != guarded:
-            parser.error("--write needs every guarded (task, method): drop --tasks / --methods")
         atomic_write(guard.FLOORS, lambda tmp: tmp.write_text(render(new)))
         atomic_write(TABLE, lambda tmp: tmp.write_text(render_table(new)))
         print(f"wrote {guard.FLOORS} (version {new['version']}) and {TABLE}")

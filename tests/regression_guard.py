@@ -1,29 +1,36 @@
-"""The extrapolation regression guard: committed demo fixtures, floors, and the one comparison.
+"""The extrapolation regression guard: committed demo fixtures, floors, sabotages and the one comparison.
 
 Shared by ``tests/test_regression_guard.py`` (the CI check and its sabotage
 tests), ``tests/test_reliability.py`` and ``tests/refresh_floors.py`` (the
 command that re-measures the floors). Not collected by pytest itself.
 
-* ``tests/data/<task>_smoke_demos.npz``: demo sets written by
-  ``python -m genil demos --task <task> --preset smoke``; ``tests/data/manifest.json``
-  records the command, seeds, code version, demo cache key, size and sha256.
+* Fixtures are named ``<task>_<preset>`` (``tests/data/manifest.json``): demo sets
+  written by ``python -m genil demos``, each with its task, preset, demonstrator
+  seed, demo cache key, size and sha256. The ``smoke`` ones are quick; the ``small``
+  ones are where a method's defining step shows: on ``halfcheetah_small`` GenIL's
+  offspring lift its extrapolation clearly above T-REX's, on ``hopper_small``
+  (an archived confirmatory demo set) they do on a length-free metric.
 * :func:`seeded_cache` verifies a fixture's checksum and puts it where the
   demo cache expects it, so a run goes through the production path
   (:func:`genil.pipeline.runner.execute`: cache lookup, method ``fit``, extrapolation
   stage, tidy rows) without training a demonstrator.
 * :func:`check_floors` is the guard's comparison; the real test and the
   sabotage tests both call it, so the sabotage tests prove that it can fail.
+* :data:`SABOTAGES` break one method's defining step each; each floor names the
+  sabotages that push it at least one margin below (``proven_by``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import json
 import math
 import shutil
 import tempfile
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from unittest import mock
@@ -38,16 +45,16 @@ from genil.pipeline.run_spec import RunSpec
 from genil.pipeline.runner import execute
 
 TESTS_DIR = Path(__file__).resolve().parent
+ROOT = TESTS_DIR.parent
 DATA_DIR = TESTS_DIR / "data"
 MANIFEST = DATA_DIR / "manifest.json"
 FLOORS = TESTS_DIR / "regression_floors.toml"
-PRESET = "smoke"
-DEMONSTRATORS = {"halfcheetah": 0, "hopper": 2}
-"""The demonstrator each fixture comes from; every guarded run of a task learns from it, whatever its seed.
-Hopper's smoke demonstrator 0 collapses between its good demo and the end of training (its unseen set ranks
-against checkpoint order, so no learner can pass a floor there), and on demonstrator 1 an untrained net ranks
-T-REX's held-out pairs perfectly by luck (the zero-learning-rate sabotage would pass); demonstrator 2 has
-neither problem (measured with tests/refresh_floors.py)."""
+REMEASURE = "python tests/refresh_floors.py --write"
+
+#: The margin rule (``floor_of``): ``margin = max(SD_MULTIPLIER * sd, MIN_MARGIN)``. Pinned here and in the
+#: floors file; tests/test_regression_guard.py fails when the file was measured under another rule.
+SD_MULTIPLIER = 3.0
+MIN_MARGIN = 0.05
 
 
 class FixtureError(AssertionError):
@@ -58,12 +65,21 @@ def manifest() -> dict:
     return json.loads(MANIFEST.read_text())
 
 
-def fixture_path(task: str) -> Path:
-    """The committed demo file of ``task``, after checking its size and sha256 against the manifest."""
+def fixture_names() -> list[str]:
+    return list(manifest()["fixtures"])
+
+
+def fixture(name: str) -> dict:
+    """The manifest entry of fixture ``name`` (``task``, ``preset``, ``demo_seed``, ``file``, checksums, ...)."""
     entries = manifest()["fixtures"]
-    if task not in entries:
-        raise FixtureError(f"no committed demo fixture for task {task!r} in {MANIFEST} (have: {', '.join(entries)})")
-    entry = entries[task]
+    if name not in entries:
+        raise FixtureError(f"no committed demo fixture {name!r} in {MANIFEST} (have: {', '.join(entries)})")
+    return entries[name]
+
+
+def fixture_path(name: str) -> Path:
+    """The committed demo file of fixture ``name``, after checking its size and sha256 against the manifest."""
+    entry = fixture(name)
     path = DATA_DIR / entry["file"]
     if not path.is_file():
         raise FixtureError(f"committed demo fixture {path} is missing; restore it from git (see tests/data/README.md)")
@@ -77,33 +93,32 @@ def fixture_path(task: str) -> Path:
     return path
 
 
-def seeded_cache(task: str, cache_dir: Path) -> Path:
-    """Put the verified fixture of ``task`` into ``cache_dir``'s demo cache; return the cached file.
+def seeded_cache(name: str, cache_dir: Path) -> Path:
+    """Put the verified fixture ``name`` into ``cache_dir``'s demo cache; return the cached file.
 
-    Fails if the preset's demo config now hashes to another key than the one
+    Fails if the fixture's preset demo config now hashes to another key than the one
     the fixture was made under (the fixture would then be served for a config
     that did not make it): regenerate the fixture and refresh the floors.
     """
-    source = fixture_path(task)
-    config = preset(PRESET, task)
-    key = demos_key(get_task(task), config.demos, DEMONSTRATORS[task])
-    recorded = manifest()["fixtures"][task]["demos_key"]
-    if key != recorded:
+    source = fixture_path(name)
+    entry = fixture(name)
+    task, config = get_task(entry["task"]), preset(entry["preset"], entry["task"])
+    key = demos_key(task, config.demos, entry["demo_seed"])
+    if key != entry["demos_key"]:
         raise FixtureError(
-            f"the {PRESET} demo config of {task} now hashes to {key}, but {source.name} was made under {recorded}; "
-            "the demo config or DEMOS_CODE_VERSION changed. Regenerate the fixture (tests/data/README.md) and "
-            "refresh the floors (python tests/refresh_floors.py --write)"
+            f"the {entry['preset']} demo config of {task.name} now hashes to {key}, but {source.name} was made under "
+            f"{entry['demos_key']}; the demo config or DEMOS_CODE_VERSION changed. Regenerate the fixture "
+            f"(tests/data/README.md) and refresh the floors ({REMEASURE})"
         )
-    target = demos_dir(cache_dir, get_task(task), config.demos, DEMONSTRATORS[task]) / "demos.npz"
+    target = demos_dir(cache_dir, task, config.demos, entry["demo_seed"]) / "demos.npz"
     target.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(source, target)
     return target
 
 
 #: Not an extrapolation metric: the reward learner's accuracy on its own held-out snippet pairs (fit.json).
-#: It is guarded beside the correlations because an *untrained* reward net can correlate with the true
-#: return by luck (a random MLP's summed output tracks how vigorous the states are, with a random sign;
-#: tests/regression_floors.toml records such values), while its held-out pair accuracy stays near chance.
+#: An *untrained* reward net can correlate with the true return by luck (a random MLP's summed output tracks
+#: how vigorous the states are, with a random sign), while its held-out pair accuracy stays near chance.
 HELDOUT_ACCURACY = "heldout_pair_accuracy"
 
 
@@ -116,20 +131,21 @@ def heldout_accuracy(fit_report: dict) -> float:
     return float("nan") if value is None else float(value)
 
 
-def measure(task: str, method: str, seed: int, workdir: Path | None = None, overrides: tuple[str, ...] = ()) -> dict[str, float]:
-    """Extrapolation metrics (+ held-out pair accuracy) of one fresh run on the committed fixture (production path).
+def measure(name: str, method: str, seed: int, workdir: Path | None = None) -> dict[str, float]:
+    """Extrapolation metrics (+ held-out pair accuracy) of one fresh run of ``method`` on fixture ``name``
+    (production path, the fixture's preset).
 
-    ``workdir`` gets ``cache/`` (seeded with the fixture) and ``results/``; a
-    temporary directory is used (and removed) when it is None. Every call fits
-    from scratch: nothing of an earlier run is reused.
+    ``workdir`` gets ``cache/`` (seeded with the fixture) and ``results/``; a temporary directory is used
+    (and removed) when it is None. Every call fits from scratch: nothing of an earlier run is reused.
     """
+    entry = fixture(name)
     owned = workdir is None
     workdir = Path(tempfile.mkdtemp(prefix="genil-guard-")) if owned else Path(workdir)
     try:
         cache_dir = workdir / "cache"
-        seeded_cache(task, cache_dir)
-        result = execute(RunSpec(task, method, seed, PRESET, tuple(overrides), demonstrator=DEMONSTRATORS[task]), "extrapolation",
-                         results_dir=workdir / "results", cache_dir=cache_dir, quiet=True)
+        seeded_cache(name, cache_dir)
+        spec = RunSpec(entry["task"], method, seed, entry["preset"], demonstrator=entry["demo_seed"])
+        result = execute(spec, "extrapolation", results_dir=workdir / "results", cache_dir=cache_dir, quiet=True)
         if "fit" in result.cached_stages:
             raise AssertionError(f"{result.directory} already held a fit; the guard must measure a fresh one")
         rows = result.rows[result.rows["stage"] == "extrapolation"]
@@ -141,17 +157,28 @@ def measure(task: str, method: str, seed: int, workdir: Path | None = None, over
             shutil.rmtree(workdir, ignore_errors=True)
 
 
-# ----------------------------------------------------------------------------- floors
+# ----------------------------------------------------------------------------- what is guarded
 
-
-#: The metrics the guard considers per task. Hopper adds the length-controlled Spearman: there a better
-#: policy also survives longer, so plain correlations reward any positive per-step reward (README,
-#: "Length confound"); on HalfCheetah every episode lasts 1000 steps and it equals Spearman. Each one
-#: gets a floor only where a sabotage proves the floor (:func:`proving_sabotages`); the floors file lists
-#: the others under ``[dropped]`` with the values that show why.
-GUARDED_METRICS = {
-    "halfcheetah": ("spearman", "kendall", HELDOUT_ACCURACY),
-    "hopper": ("spearman", "kendall", "partial_spearman_length", HELDOUT_ACCURACY),
+#: What the guard measures: fixture -> method -> the metrics that are candidates for a band (each gets one only
+#: where a sabotage proves or trips it); the floors file lists the others under ``[dropped]`` with the values
+#: that show why.
+#:
+#: * ``halfcheetah_small``: every HalfCheetah episode lasts 1000 steps, so plain correlations are length-free;
+#:   ``spearman_above_good`` ranks only the unseen trajectories better than the good demo, and
+#:   ``frac_above_good_ranked_above`` is the share of them the reward ranks above it (extrapolation proper).
+#: * ``hopper_small``: a better Hopper policy also survives longer and counting steps ranks the trajectories
+#:   about as well as any reward, so only the two length-controlled correlations count.
+#: * ``halfcheetah_smoke``: D-REX's direction. Its smoke reward is stably anti-correlated with the true return
+#:   (the smoke-sized BC policy is worse than noise) and inverting its noise order flips the sign. On
+#:   ``halfcheetah_small`` a D-REX run (BC, 15 rollouts of 1000 steps) costs ~16 s, too much beside the rest.
+#:
+#: The smoke fixtures' GenIL and T-REX checks are covered by the small ones, so they are not run twice.
+GUARDED = {
+    "halfcheetah_small": {method: ("spearman", "kendall", "pearson", "spearman_above_good",
+                                   "frac_above_good_ranked_above", HELDOUT_ACCURACY) for method in ("genil", "trex")},
+    "hopper_small": {method: ("partial_spearman_length", "spearman_common_length", HELDOUT_ACCURACY)
+                     for method in ("genil", "trex", "drex")},
+    "halfcheetah_smoke": {"drex": ("spearman", "kendall", HELDOUT_ACCURACY)},
 }
 
 
@@ -163,8 +190,8 @@ def learned_reward_methods() -> list[str]:
 
 
 def guarded_pairs() -> list[tuple[str, str]]:
-    """Every (task, method) the guard must cover: each committed fixture x each learned-reward method."""
-    return [(task, method) for task in manifest()["fixtures"] for method in learned_reward_methods()]
+    """Every (fixture, method) the guard measures, in :data:`GUARDED` order."""
+    return [(name, method) for name, methods in GUARDED.items() for method in methods]
 
 
 def load_floors(path: Path = FLOORS) -> dict:
@@ -173,67 +200,130 @@ def load_floors(path: Path = FLOORS) -> dict:
 
 
 def floor_entries(floors: dict) -> list[tuple[str, str]]:
-    """(task, method) pairs that have floors, in file order."""
-    return [(task, method) for task, methods in floors.get("floors", {}).items() for method in methods]
+    """(fixture, method) pairs that have bands, in file order."""
+    return [(name, method) for name, methods in floors.get("bands", {}).items() for method in methods]
 
 
-def floor_of(values: list[float], k: float, min_margin: float) -> dict:
-    """Floor and spread of one metric over seeds: ``floor = min(mean - margin, lowest value)``, rounded down to 3 decimals.
+def band_of(values: list[float], k: float = SD_MULTIPLIER, min_margin: float = MIN_MARGIN) -> dict:
+    """The band one metric must stay in, from its values over seeds: ``[floor, ceiling]``, 3 decimals, outward.
 
-    ``margin = max(k * sd, min_margin)`` (sample sd, ddof=1) is also the gap a sabotage must open
-    below the floor to prove it. The lowest value bounds the floor because with many seeds one can
-    lie more than k sd below the mean (up to (n-1)/sqrt(n) sd): a seed that was measured must pass. ``values``: (n_seeds,) the metric at seeds 0..n-1, kept unrounded so
-    that the floor can be recomputed exactly from the file.
+    ``floor = min(mean - margin, lowest value)``, ``ceiling = max(mean + margin, highest value)``, clipped to
+    the metrics' range [-1, 1]; ``margin = max(k * sd, min_margin)`` (sample sd, ddof=1) is also the gap a
+    sabotage must open outside the band to prove it. The extreme values bound the band because with many
+    seeds one can lie more than k sd from the mean (up to (n-1)/sqrt(n) sd): a seed that was measured must
+    pass. The floor says the method still learns what it learned; the ceiling says it still behaves as it
+    did (on ``hopper_small`` GenIL's offspring lower a length-controlled correlation below T-REX's, so only
+    a ceiling tells GenIL from GenIL without its GA there). ``values``: (n_seeds,) the metric at seeds
+    0..n-1, kept unrounded so that the band can be recomputed exactly from the file.
     """
     array = np.asarray(values, dtype=np.float64)
     mean = float(array.mean())
     sd = float(array.std(ddof=1)) if len(array) > 1 else 0.0
     margin = max(k * sd, min_margin)
     floor = max(-1.0, math.floor(min(mean - margin, float(array.min())) * 1000) / 1000)
-    return {"floor": floor, "mean": round(mean, 4), "sd": round(sd, 4), "margin": round(margin, 4),
-            "min": round(float(array.min()), 4), "values": [float(v) for v in array]}
+    ceiling = min(1.0, math.ceil(max(mean + margin, float(array.max())) * 1000) / 1000)
+    return {"floor": floor, "ceiling": ceiling, "mean": round(mean, 4), "sd": round(sd, 4), "margin": round(margin, 4),
+            "min": round(float(array.min()), 4), "max": round(float(array.max()), 4), "values": [float(v) for v in array]}
 
 
-def proving_sabotages(fields: dict) -> list[str]:
-    """The sabotages whose recorded value lies at least ``margin`` below the floor (NaN never proves)."""
-    return [name for name in SABOTAGES
-            if fields.get(f"sabotaged_{name}", math.nan) <= fields["floor"] - fields["margin"] + 1e-9]
+def outside_by_margin(value: float | None, fields: dict) -> bool:
+    """Whether ``value`` lies at least the margin below the floor or above the ceiling (NaN or missing: always)."""
+    if value is None or not math.isfinite(value):
+        return True
+    return value <= fields["floor"] - fields["margin"] + 1e-9 or value >= fields["ceiling"] + fields["margin"] - 1e-9
+
+
+def proving_sabotages(method: str, fields: dict) -> list[str]:
+    """The sabotages of ``method`` whose recorded values (one per sabotage seed) all lie at least ``margin`` outside
+    the band: a proof that holds at several seeds holds at the guard seed on another CPU, which moves a value about
+    as a change of seed would."""
+    return [name for name in sabotages_of(method)
+            if all(outside_by_margin(v, fields) for v in fields.get(f"sabotaged_{name}", [math.nan]))]
+
+
+def tripping_sabotages(method: str, fields: dict) -> list[str]:
+    """The sabotages of ``method`` whose recorded values all lie outside the band but do not prove it (by less than
+    the margin at some seed): the guard fails with them, with less room than a proof for another CPU."""
+    proven = proving_sabotages(method, fields)
+    return [name for name in sabotages_of(method) if name not in proven
+            and all(distance_outside(v, fields) > 0 for v in fields.get(f"sabotaged_{name}", [math.nan]))]
+
+
+def distance_outside(value: float, fields: dict) -> float:
+    """How far ``value`` lies outside the band (negative inside it)."""
+    return max(fields["floor"] - value, value - fields["ceiling"])
 
 
 @dataclass(frozen=True)
 class Verdict:
-    """The guard's answer for one (task, method): ``failures`` lists each metric below its floor."""
+    """The guard's answer for one (fixture, method): ``failures`` lists each metric outside its band."""
 
-    task: str
+    fixture: str
     method: str
     measured: dict[str, float]
-    floors: dict[str, float]
+    bands: dict[str, tuple[float, float]]
     failures: tuple[str, ...]
 
     @property
     def ok(self) -> bool:
         return not self.failures
 
+    @property
+    def tripped(self) -> set[str]:
+        return {failure.split()[0] for failure in self.failures}
+
     def describe(self) -> str:
-        parts = [f"{m} {self.measured.get(m, float('nan')):.3f} (floor {f:.3f})" for m, f in self.floors.items()]
-        status = "ok" if self.ok else "BELOW FLOOR: " + "; ".join(self.failures)
-        return f"{self.task}/{self.method}: " + ", ".join(parts) + f" -> {status}"
+        parts = [f"{m} {self.measured.get(m, float('nan')):.3f} (band [{lo:.3f}, {hi:.3f}])" for m, (lo, hi) in self.bands.items()]
+        status = "ok" if self.ok else "OUTSIDE BAND: " + "; ".join(self.failures)
+        return f"{self.fixture}/{self.method}: " + ", ".join(parts) + f" -> {status}"
 
 
-def check_floors(task: str, method: str, measured: dict[str, float], floors: dict) -> Verdict:
+def check_floors(name: str, method: str, measured: dict[str, float], floors: dict) -> Verdict:
     """Compare measured extrapolation metrics against the floors file: THE guard check.
 
-    Every metric that has a floor under ``[floors.<task>.<method>]`` is checked. A metric fails when it is below its floor, or missing / not a number
-    (NaN compares false, so a broken learner cannot pass by producing NaN).
+    Every metric that has a band under ``[bands.<fixture>.<method>]`` is checked. A metric fails when it is
+    below its floor, above its ceiling, or missing / not a number (NaN compares false, so a broken learner
+    cannot pass by producing NaN).
     """
-    entry = floors["floors"][task][method]
-    wanted = {metric: float(fields["floor"]) for metric, fields in entry.items()}
+    entry = floors["bands"][name][method]
+    wanted = {metric: (float(fields["floor"]), float(fields["ceiling"])) for metric, fields in entry.items()}
     failures = []
-    for metric, floor in wanted.items():
+    for metric, (floor, ceiling) in wanted.items():
         value = measured.get(metric)
-        if value is None or not value >= floor:
-            failures.append(f"{metric} {value if value is None else round(value, 4)} < floor {floor:.4f}")
-    return Verdict(task, method, dict(measured), wanted, tuple(failures))
+        if value is None or not floor <= value <= ceiling:
+            shown = value if value is None else round(value, 4)
+            failures.append(f"{metric} {shown} outside [{floor:.4f}, {ceiling:.4f}]")
+    return Verdict(name, method, dict(measured), wanted, tuple(failures))
+
+
+# ----------------------------------------------------------------------------- sources the floors depend on
+
+
+def guarded_sources() -> list[str]:
+    """The project files a guarded measurement runs (paths relative to the repository root, sorted).
+
+    Every module of ``genil`` and ``baselines`` loaded in this process, plus this file (its sabotages make
+    the ``sabotaged_*`` values). Called by the refresh after measuring, when every module a run needs is loaded.
+    """
+    import sys
+
+    paths = {Path(__file__).resolve()}
+    for module in list(sys.modules.values()):
+        where = getattr(module, "__file__", None)
+        if where and Path(where).resolve().is_relative_to(ROOT):
+            relative = Path(where).resolve().relative_to(ROOT)
+            if relative.parts[0] in ("genil", "baselines"):
+                paths.add(Path(where).resolve())
+    return sorted(str(path.relative_to(ROOT)) for path in paths)
+
+
+def sources_hash(sources: list[str]) -> str:
+    """sha256 over the listed files' paths and contents (16 hex digits); a missing file hashes as missing."""
+    digest = hashlib.sha256()
+    for relative in sorted(sources):
+        path = ROOT / relative
+        digest.update(f"{relative}\0{file_sha256(path) if path.is_file() else 'missing'}\n".encode())
+    return digest.hexdigest()[:16]
 
 
 # ----------------------------------------------------------------------------- sabotage
@@ -249,7 +339,7 @@ def _derangement(n: int, rng) -> list[int]:
 
 @contextlib.contextmanager
 def shuffled_ranks(seed: int = 0) -> Iterator[None]:
-    """Sabotage: every ranked trajectory gets another one's rank before snippet pairs are labelled.
+    """Every ranked trajectory gets another one's rank before snippet pairs are labelled.
 
     Wraps the snippet sampler the shared reward learner calls
     (``genil.methods.base.sample_snippet_pairs``), so GenIL, T-REX and D-REX all learn
@@ -278,11 +368,10 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
 
 @contextlib.contextmanager
 def zero_learning_rate() -> Iterator[None]:
-    """Sabotage: the reward trainer's Adam optimiser runs with learning rate 0.
+    """The reward trainer's Adam optimiser runs with learning rate 0: the net stays at its seeded initialisation.
 
-    ``reward.learning_rate`` must be > 0 by validation, so the optimiser class
-    the trainer builds (``torch.optim.Adam``) is replaced by one that forces
-    ``lr=0``: every step leaves the weights at their (seeded) initialisation.
+    ``reward.learning_rate`` must be > 0 by validation, so the optimiser class the trainer builds
+    (``torch.optim.Adam``) is replaced by one that forces ``lr=0``.
     """
     import torch
 
@@ -296,11 +385,10 @@ def zero_learning_rate() -> Iterator[None]:
 
 @contextlib.contextmanager
 def flipped_labels() -> Iterator[None]:
-    """Sabotage: the training loss reads every pair's label inverted (the better snippet taken as the worse).
+    """The training loss reads every pair's label inverted (a sign slip in the T-REX loss).
 
-    Patches the T-REX loss the reward trainer calls (``genil.core.reward.engine.trex_loss``)
-    to score ``1 - labels``: the learner fits the reverse order, while the held-out
-    pair accuracy is still scored against the true labels. A sign slip in the loss.
+    Patches ``genil.core.reward.engine.trex_loss`` to score ``1 - labels``: the learner fits the reverse
+    order, while the held-out pair accuracy is still scored against the true labels.
     """
     import genil.core.reward.engine as engine
 
@@ -313,4 +401,97 @@ def flipped_labels() -> Iterator[None]:
         yield
 
 
-SABOTAGES = {"flipped_labels": flipped_labels, "shuffled_ranks": shuffled_ranks, "zero_learning_rate": zero_learning_rate}
+@contextlib.contextmanager
+def no_offspring() -> Iterator[None]:
+    """GenIL's genetic step removed: ``breed`` returns the two demos and no offspring, so GenIL is T-REX."""
+    import genil.methods.genil as genil_method
+    from genil.core.genetic import GeneticLog
+
+    def breed(demos, config, rng):
+        return demos, GeneticLog(0, np.zeros(config.n_ranks - 1, dtype=np.int64), 0, 0, 0)
+
+    with mock.patch.object(genil_method, "breed", breed):
+        yield
+
+
+@contextlib.contextmanager
+def wrong_parent_ranks() -> Iterator[None]:
+    """Crossover copies each block's states from one parent and its per-step ranks from the other.
+
+    Wraps ``genil.core.genetic.crossover_and_mutate``: every unmutated step whose pool index came from
+    parent x takes y's rank at that step, and the other way round (a swapped ``np.where``).
+    """
+    import genil.core.genetic as genetic
+
+    original = genetic.crossover_and_mutate
+
+    def crossover(x, y, pool_size, config, rng):
+        child = original(x, y, pool_size, config, rng)
+        length = len(child["indices"])
+        from_x = child["indices"] == x.indices[:length]
+        swapped = np.where(from_x, y.ranks[:length], x.ranks[:length])
+        child["ranks"] = np.where(child["mutated"], child["ranks"], swapped)
+        return child
+
+    with mock.patch.object(genetic, "crossover_and_mutate", crossover):
+        yield
+
+
+@contextlib.contextmanager
+def no_mutation() -> Iterator[None]:
+    """GenIL's mutation removed: crossover runs with ``p_mutation = 0`` (the random draws stay as they were)."""
+    import genil.core.genetic as genetic
+
+    original = genetic.crossover_and_mutate
+
+    def crossover(x, y, pool_size, config, rng):
+        return original(x, y, pool_size, dataclasses.replace(config, p_mutation=0.0), rng)
+
+    with mock.patch.object(genetic, "crossover_and_mutate", crossover):
+        yield
+
+
+@contextlib.contextmanager
+def inverted_noise_order() -> Iterator[None]:
+    """D-REX ranks its rollouts the wrong way round: more noise ranks higher.
+
+    Wraps the ``RankedSet.from_observations`` D-REX calls (``baselines.drex.RankedSet``) so that rank r of
+    the noise levels becomes ``max - r``.
+    """
+    import baselines.drex as drex
+    from genil.core.ranking import RankedSet
+
+    class Inverted(RankedSet):
+        @classmethod
+        def from_observations(cls, observations, ranks, origins=None):
+            top = max(ranks)
+            return RankedSet.from_observations(observations, [top - r for r in ranks], origins)
+
+    with mock.patch.object(drex, "RankedSet", Inverted):
+        yield
+
+
+@dataclass(frozen=True)
+class Sabotage:
+    """One way to break a method's defining step; ``methods`` are those it applies to (None: every reward method)."""
+
+    make: Callable[[], contextlib.AbstractContextManager]
+    methods: frozenset[str] | None
+    what: str
+
+
+SABOTAGES = {
+    "flipped_labels": Sabotage(flipped_labels, None, "the T-REX loss reads every label inverted"),
+    "shuffled_ranks": Sabotage(shuffled_ranks, None, "each ranked trajectory gets another one's rank"),
+    "zero_learning_rate": Sabotage(zero_learning_rate, None, "the reward net never leaves its initialisation"),
+    "no_offspring": Sabotage(no_offspring, frozenset({"genil"}), "GenIL without its GA: the two demos only (T-REX)"),
+    "wrong_parent_ranks": Sabotage(wrong_parent_ranks, frozenset({"genil"}),
+                                   "crossover takes each block's ranks from the other parent"),
+    "no_mutation": Sabotage(no_mutation, frozenset({"genil"}), "crossover without mutation"),
+    "inverted_noise_order": Sabotage(inverted_noise_order, frozenset({"drex"}), "D-REX ranks noisier rollouts higher"),
+}
+
+
+def sabotages_of(method: str) -> list[str]:
+    """The sabotages that apply to ``method``, in :data:`SABOTAGES` order."""
+    return [name for name, s in SABOTAGES.items() if s.methods is None or method in s.methods]

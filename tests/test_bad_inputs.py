@@ -59,7 +59,7 @@ def _set(header, arrays, **changes):
 
 def _demo_file(edit: Callable[[dict, dict], None]) -> Callable[[Path], None]:
     def load(store: Path) -> None:
-        path = _edit_demo_file(guard.fixture_path(TASK), store / "inputs" / "demos.npz", edit)
+        path = _edit_demo_file(guard.fixture_path(f"{TASK}_smoke"), store / "inputs" / "demos.npz", edit)
         DemoSet.load(path)
 
     return load
@@ -68,7 +68,7 @@ def _demo_file(edit: Callable[[dict, dict], None]) -> Callable[[Path], None]:
 def _truncated(store: Path) -> None:
     path = store / "inputs" / "demos.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = guard.fixture_path(TASK).read_bytes()
+    data = guard.fixture_path(f"{TASK}_smoke").read_bytes()
     path.write_bytes(data[: len(data) * 2 // 3])
     DemoSet.load(path)
 
@@ -79,7 +79,7 @@ def _with_value(array: np.ndarray, index: tuple, value: float) -> np.ndarray:
 
 
 def _mismatched_demos_to_genil(store: Path) -> None:
-    committed = DemoSet.load(guard.fixture_path(TASK))
+    committed = DemoSet.load(guard.fixture_path(f"{TASK}_smoke"))
     bad = committed.trajectories[committed.bad].observations
     good = committed.trajectories[committed.good].observations[:, :11]
     GenIL().fit(StateOnlyDemos(TASK, bad, good), get_task(TASK), preset("smoke", TASK), np.random.default_rng(0),
@@ -89,7 +89,7 @@ def _mismatched_demos_to_genil(store: Path) -> None:
 def _other_task(store: Path) -> None:
     path = store / "inputs" / "hopper.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(guard.fixture_path("hopper"), path)
+    shutil.copyfile(guard.fixture_path("hopper_smoke"), path)
     DemoSet.load(path).check_task(TASK, get_task(TASK).observation_shape, str(path))
 
 
@@ -161,7 +161,7 @@ def _inverting_horizon(store: Path) -> None:
 def _import_folder(edit: Callable[[Path, dict], None]) -> Callable[[Path], None]:
     """Import a folder of the fixture's episodes as set ``probe``, with ``edit(folder, manifest)`` applied first."""
     def attempt(store: Path) -> None:
-        folder = write_folder(store / "inputs" / "episodes", DemoSet.load(guard.fixture_path(TASK)), 3)
+        folder = write_folder(store / "inputs" / "episodes", DemoSet.load(guard.fixture_path(f"{TASK}_smoke")), 3)
         manifest = json.loads((folder / "manifest.json").read_text())
         edit(folder, manifest)
         (folder / "manifest.json").write_text(json.dumps(manifest))

@@ -76,12 +76,11 @@ def test_extrapolation_rows_carry_the_beyond_demo_metrics_of_the_points(halfchee
         below = unseen[unseen.true_return < bad.true_return]
         assert rows["n_above_good"] == len(above) and rows["n_below_bad"] == len(below)
         assert rows["n_above_good"] + rows["n_below_bad"] <= rows["n_trajectories"]
-        if len(above):
-            assert rows["frac_above_good_ranked_above"] == pytest.approx(
-                (above.predicted_return > good.predicted_return).mean())
-        if len(below):
-            assert rows["frac_below_bad_ranked_below"] == pytest.approx(
-                (below.predicted_return < bad.predicted_return).mean())
+        # The smoke demonstrator's unseen set reaches above its good demo and below its bad one (checkpoint 0),
+        # so both fractions are computed here; an empty side would make them NaN and this test fail, not skip.
+        assert len(above) and len(below), "the smoke demonstrator no longer leaves room on both sides of its demos"
+        assert rows["frac_above_good_ranked_above"] == pytest.approx((above.predicted_return > good.predicted_return).mean())
+        assert rows["frac_below_bad_ranked_below"] == pytest.approx((below.predicted_return < bad.predicted_return).mean())
 
 
 def test_extrapolation_stored_before_the_beyond_demo_metrics_is_recomputed(halfcheetah_results, cache_dir, cache_copy,

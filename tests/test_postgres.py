@@ -36,7 +36,7 @@ from genil.pipeline.grid import GridOptions, expand, run_grid
 
 def _fresh_cache(path: Path) -> Path:
     """A run cache holding only the committed smoke HalfCheetah demos (no demonstrator is trained)."""
-    guard.seeded_cache("halfcheetah", path)
+    guard.seeded_cache("halfcheetah_smoke", path)
     return path
 
 
@@ -49,9 +49,10 @@ def _study(url: str, name: str = STUDY):
     return optuna.load_study(study_name=name, storage=resolve_storage(url))
 
 
-def _spawn(command: list[str], log: Path) -> subprocess.Popen:
-    """A worker process; its stderr goes to ``log`` (kept on the process as ``.log``)."""
-    process = subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
+def _spawn(processes, command: list[str], log: Path) -> subprocess.Popen:
+    """A worker process (killed when the test ends: the ``processes`` fixture); its stderr goes to ``log`` (kept on
+    the process as ``.log``)."""
+    process = processes(command, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=open(log, "w"), text=True)
     process.log = log  # type: ignore[attr-defined]
     return process
 
@@ -85,18 +86,18 @@ def _sweep_rows_once(results: Path, study) -> None:
         assert rows.groupby(["seed", "metric"]).size().eq(1).all(), trial.number
 
 
-def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(postgres, run_cache, tmp_path, capsys):
+def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(postgres, run_cache, tmp_path, capsys, processes):
     """Three workers, one SIGKILLed mid-trial and started again: exactly the trial limit, nothing lost or doubled."""
     url = postgres.database("sweep_workers")
     results = tmp_path / "results"
     command = _worker(run_cache, results, "--trials", "6", "--seeds", "2", "--heldout-seeds", "0", "--heartbeat", "1",
                       "--storage", url)
-    workers = [_spawn(command, tmp_path / f"worker{i}.log") for i in range(3)]
+    workers = [_spawn(processes, command, tmp_path / f"worker{i}.log") for i in range(3)]
     before, killed = kill_mid_trial(lambda: _study(url), workers)
     survivors = [w for w in workers if w.returncode != -signal.SIGKILL]
     assert len(survivors) == 2
     assert _study(url).trials[killed].state == TrialState.RUNNING, "the trial ended before the kill landed"
-    survivors.append(_spawn(command, tmp_path / "restarted.log"))
+    survivors.append(_spawn(processes, command, tmp_path / "restarted.log"))
     _wait_all(survivors)
 
     study = _study(url)
@@ -176,7 +177,7 @@ GRID = ["--tasks", "halfcheetah", "--methods", "genil", "trex", "--seeds", "0", 
         "--stage", "extrapolation", *FAST]
 
 
-def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, tmp_path, capsys):
+def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, tmp_path, capsys, processes):
     url = postgres.database("grid_two")
     results = tmp_path / "results"
     specs = expand(["halfcheetah"], ["genil", "trex"], [0, 1], "smoke", FAST[1::2], ",".join(sorted(FAST[1::2])))
@@ -185,7 +186,7 @@ def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, t
 
     command = [sys.executable, "-m", "genil", "grid", *GRID, "--storage", url, "--study-name", "grid",
                "--cache-dir", str(run_cache), "--results-dir", str(results), "--heartbeat", "2", "--quiet"]
-    outputs = _wait_all([_spawn(command, tmp_path / f"grid{i}.log") for i in range(2)])
+    outputs = _wait_all([_spawn(processes, command, tmp_path / f"grid{i}.log") for i in range(2)])
     ran = [int(out.split("this worker ran ")[1].split()[0]) for out in outputs]
     assert sum(ran) == len(specs), outputs
 
@@ -247,13 +248,13 @@ def _completed(url: str) -> list:
         return []
 
 
-def test_a_lost_database_is_one_line_without_thread_tracebacks(postgres, run_cache, tmp_path):
+def test_a_lost_database_is_one_line_without_thread_tracebacks(postgres, run_cache, tmp_path, processes):
     """`genil db stop` mid-sweep: the worker's stderr is the one documented line (Optuna's heartbeat thread,
     which meets the loss first, ends quietly)."""
     url = postgres.database("sweep_lost")
     command = _worker(run_cache, tmp_path / "results", "--trials", "20", "--seeds", "2", "--heldout-seeds", "0",
                       "--heartbeat", "1", "--storage", url, "--quiet")
-    worker = _spawn(command, tmp_path / "worker.log")
+    worker = _spawn(processes, command, tmp_path / "worker.log")
     try:
         deadline = time.monotonic() + 120
         while not _completed(url):

@@ -46,10 +46,11 @@ class Update(NamedTuple):
     optimizer_after: dict[str, Any]
     logged: dict[str, Any]
     n_updates_after: int
+    progress_remaining: float
 
 
 def _ppo(cls: type[PPO], settings: dict[str, Any]) -> PPO:
-    return cls("MlpPolicy", get_task("hopper").make_vec_env(2, 0), seed=0, device="cpu", **SIZES, **settings)
+    return cls("MlpPolicy", get_task("hopper").make_vec_env(2, 0), seed=0, device="cpu", **{**SIZES, **settings})
 
 
 def _sb3_updates(n_updates: int, settings: dict[str, Any]) -> list[Update]:
@@ -64,7 +65,7 @@ def _sb3_updates(n_updates: int, settings: dict[str, Any]) -> list[Update]:
         sb3_train()
         updates.append(Update(*before, [p.detach().clone() for p in model.policy.parameters()],
                               copy.deepcopy(model.policy.optimizer.state_dict()), dict(model.logger.name_to_value),
-                              model._n_updates))
+                              model._n_updates, model._current_progress_remaining))
 
     model.train = recorded_train
     model.learn(n_updates * 2 * SIZES["n_steps"])
@@ -84,9 +85,15 @@ def _numpy_ppo_from(update: Update, settings: dict[str, Any]) -> NumpyPPO:
 
 
 def _train_on(model: NumpyPPO, update: Update) -> None:
+    """One NumpyPPO update on SB3's rollouts, drawing SB3's minibatch permutations (NumPy's global RNG, restored after)."""
     model.rollout_buffer = copy.deepcopy(update.buffer)
+    model._current_progress_remaining = update.progress_remaining
+    saved = np.random.get_state()
     np.random.set_state(update.rng)
-    model.train()
+    try:
+        model.train()
+    finally:
+        np.random.set_state(saved)
 
 
 def _adam_steps(optimizer_state: dict[str, Any]) -> list[float]:
@@ -134,6 +141,51 @@ def test_numpy_updates_equal_sb3s_from_the_same_state_and_rollouts(settings):
         assert logged["train/clip_fraction"] == pytest.approx(update.logged["train/clip_fraction"], abs=0.01)
         if "clip_range" in settings:
             assert logged["train/clip_fraction"] > 0.05, "the clipped branch of the surrogate is exercised"
+
+
+def _linear(start: float):
+    """A schedule falling linearly from ``start`` to ``start / 4`` (at 0 the clip range would clip every ratio, and
+    which side of a zero-width clip a ratio falls on is round-off)."""
+    return lambda progress_remaining: start * (0.25 + 0.75 * progress_remaining)
+
+
+@pytest.mark.parametrize("settings,first", [
+    pytest.param({}, 0, id="from-an-empty-adam-state"),
+    pytest.param({"batch_size": 48}, 1, id="partial-last-minibatch"),
+    pytest.param({"learning_rate": _linear(1e-3), "clip_range": _linear(0.05)}, 1, id="linear-schedules"),
+    pytest.param({"n_epochs": 10, "batch_size": 16}, 1, id="80-adam-steps-per-update"),
+])
+@pytest.mark.filterwarnings("ignore:You have specified a mini-batch size of 48")
+def test_numpy_updates_equal_sb3s_in_the_other_regimes(settings, first):
+    """From update ``first`` on (0: Adam's state still empty), each NumPy update equals SB3's: 128 samples in
+    minibatches of 48 leave a last one of 32; learning rate and clip range follow schedules of the progress left;
+    10 epochs of 16-sample minibatches make 80 Adam steps per update, 240 over the three compared."""
+    updates = _sb3_updates(4, settings)
+    model = _numpy_ppo_from(updates[first], settings)
+    for update in updates[first:]:
+        _train_on(model, update)
+        _assert_same_state(model, update)
+        for key in ("train/policy_gradient_loss", "train/value_loss", "train/clip_range"):
+            assert model.logger.name_to_value[key] == pytest.approx(update.logged[key], rel=1e-3, abs=1e-7), key
+    if "learning_rate" in settings:
+        rates = [u.optimizer_after["param_groups"][0]["lr"] for u in updates[first:]]
+        assert rates == sorted(rates, reverse=True) and rates[0] > rates[-1], "the schedule moved the learning rate"
+        assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(rates[-1])
+
+
+@pytest.mark.parametrize("settings,reason", [
+    pytest.param({"use_sde": True}, "it needs a diagonal Gaussian policy", id="gsde"),
+    pytest.param({"policy_kwargs": {"activation_fn": torch.nn.ReLU}}, "tanh activations", id="relu"),
+    pytest.param({"clip_range_vf": 0.2}, "clip_range_vf", id="value-clipping"),
+    pytest.param({"policy_kwargs": {"optimizer_kwargs": {"weight_decay": 1e-4}}}, "implements plain Adam", id="weight-decay"),
+    pytest.param({"policy_kwargs": {"optimizer_kwargs": {"amsgrad": True}}}, "implements plain Adam", id="amsgrad"),
+])
+def test_what_the_numpy_update_does_not_cover_is_refused_with_the_fix(settings, reason):
+    """Refused when built (gSDE, activations, value clipping) or at the first update (the optimiser's settings)."""
+    with pytest.raises(ConfigError, match=rf"^ppo\.backend=numpy.*{reason}.*use ppo\.backend=sb3"):
+        model = _ppo(NumpyPPO, settings)
+        model.set_logger(configure(None, []))
+        model.learn(2 * SIZES["n_steps"])
 
 
 def test_a_tiny_target_kl_stops_both_backends_at_the_same_minibatch():

@@ -86,7 +86,7 @@ class Workspace:
 def workspace(root: Path) -> Workspace:
     """A fresh cache holding the committed HalfCheetah demo fixture (checksum verified), and a results dir."""
     space = Workspace(Path(root))
-    guard.seeded_cache(TASK, space.cache)
+    guard.seeded_cache(f"{TASK}_smoke", space.cache)
     return space
 
 
@@ -95,13 +95,34 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
 
 
+_STARTED: list[subprocess.Popen] = []
+
+
+@pytest.fixture(autouse=True)
+def _no_process_outlives_its_test():
+    """Every process a test here starts (:func:`spawn`, :func:`start`) is killed, with its group, when it ends."""
+    yield
+    while _STARTED:
+        process = _STARTED.pop()
+        try:
+            os.killpg(process.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        process.wait(timeout=30)
+
+
+def start(command: list[str], **kwargs) -> subprocess.Popen:
+    """``subprocess.Popen`` in a session of its own, killed when the test ends."""
+    process = subprocess.Popen(command, start_new_session=True, **kwargs)
+    _STARTED.append(process)
+    return process
+
+
 def spawn(argv: list[str], log_dir: Path) -> subprocess.Popen:
     """``python -m genil ARGV`` in a new process (output to files, so no pipe can fill up)."""
     log_dir.mkdir(parents=True, exist_ok=True)
-    process = subprocess.Popen(
-        [sys.executable, "-m", "genil", *argv], cwd=ROOT, env=_env(),
-        stdout=open(log_dir / "stdout", "w"), stderr=open(log_dir / "stderr", "w"),
-    )
+    process = start([sys.executable, "-m", "genil", *argv], cwd=ROOT, env=_env(),
+                    stdout=open(log_dir / "stdout", "w"), stderr=open(log_dir / "stderr", "w"))
     process.log_dir = log_dir  # type: ignore[attr-defined]
     return process
 
@@ -186,7 +207,7 @@ def test_sigkill_during_reward_learning_then_rerun_equals_an_uninterrupted_run(t
     killed = workspace(tmp_path / "killed")
     argv = killed.argv("run", "--task", TASK, "--method", "genil", "--seed", "0", "--preset", "smoke",
                        *(f"--set={o}" for o in FIT_OVERRIDES))
-    spec = RunSpec(TASK, "genil", 0, "smoke", FIT_OVERRIDES, demonstrator=guard.DEMONSTRATORS[TASK])
+    spec = RunSpec(TASK, "genil", 0, "smoke", FIT_OVERRIDES, demonstrator=guard.fixture(f"{TASK}_smoke")["demo_seed"])
     directory = resolve_run(spec, killed.cache).directory
 
     process = spawn(argv, tmp_path / "proc")
@@ -246,8 +267,8 @@ def test_sigkill_while_writing_a_results_table_keeps_a_readable_table(tmp_path):
     version = 1
     for suffix in (".parquet", ".csv", ".parquet"):  # killed inside the table's write, then inside its CSV view's
         before = _versions(read_table(path))
-        process = subprocess.Popen([sys.executable, str(script), str(path), str(N_ROWS), str(version)], cwd=ROOT,
-                                   stdout=subprocess.DEVNULL, env=_env())
+        process = start([sys.executable, str(script), str(path), str(N_ROWS), str(version)], cwd=ROOT,
+                        stdout=subprocess.DEVNULL, env=_env())
         temporary = f".{path.stem}.*.tmp{suffix}"
         known = set(path.parent.glob(temporary))
         kill_when(process, lambda t=temporary, k=known: bool(set(path.parent.glob(t)) - k),
@@ -278,7 +299,7 @@ def test_sigkill_during_demonstrator_training_then_rerun_equals_an_uninterrupted
     structure; its arrays are compared by ``tests/refresh_floors.py --regenerate-fixtures``.)
     """
     def argv(cache: Path) -> list[str]:
-        return ["demos", "--task", TASK, "--preset", "smoke", "--demo-seeds", str(guard.DEMONSTRATORS[TASK]),
+        return ["demos", "--task", TASK, "--preset", "smoke", "--demo-seeds", str(guard.fixture(f"{TASK}_smoke")["demo_seed"]),
                 "--cache-dir", str(cache), "--results-dir", str(cache.parent / "results"), "--quiet"]
 
     checkpoints = tmp_path / "killed" / "cache" / "demos" / TASK
@@ -290,7 +311,7 @@ def test_sigkill_during_demonstrator_training_then_rerun_equals_an_uninterrupted
            (argv(tmp_path / "uninterrupted" / "cache"), tmp_path / "reference"))
     made = DemoSet.load(next(checkpoints.glob("*/demos.npz")))
     reference = DemoSet.load(next((tmp_path / "uninterrupted" / "cache" / "demos" / TASK).glob("*/demos.npz")))
-    committed = DemoSet.load(guard.fixture_path(TASK))
+    committed = DemoSet.load(guard.fixture_path(f"{TASK}_smoke"))
     assert (made.bad, made.good, made.unseen) == (reference.bad, reference.good, reference.unseen)
     for a, b in zip(made.trajectories, reference.trajectories, strict=True):
         np.testing.assert_array_equal(a.observations, b.observations)
@@ -306,7 +327,7 @@ def test_sigkill_during_ppo_then_rerun_equals_an_uninterrupted_run(tmp_path):
     killed = workspace(tmp_path / "killed")
     args = ["run", "--task", TASK, "--method", "trex", "--seed", "0", "--preset", "smoke", "--stage", "all",
             "--set", "policy.updates=40"]  # PPO long enough to log progress (every 5 s)
-    spec = RunSpec(TASK, "trex", 0, "smoke", ("policy.updates=40",), demonstrator=guard.DEMONSTRATORS[TASK])
+    spec = RunSpec(TASK, "trex", 0, "smoke", ("policy.updates=40",), demonstrator=guard.fixture(f"{TASK}_smoke")["demo_seed"])
     directory = resolve_run(spec, killed.cache).directory
     process = spawn(killed.argv(*args), tmp_path / "proc")
     kill_when(process, file_contains(directory / "log.txt", rf"PPO {TASK}: \d+/40 updates"), "PPO progress", 300)
@@ -322,7 +343,7 @@ def test_sigkill_during_ppo_then_rerun_equals_an_uninterrupted_run(tmp_path):
 
 def test_same_seed_same_rows_in_two_fresh_processes(tmp_path):
     """GenIL (GA + reward learning + extrapolation) from the committed fixture, twice: identical rows and weights."""
-    args = ("run", "--task", TASK, "--method", "genil", "--seed", "3", "--demo-seed", str(guard.DEMONSTRATORS[TASK]))
+    args = ("run", "--task", TASK, "--method", "genil", "--seed", "3", "--demo-seed", str(guard.fixture(f"{TASK}_smoke")["demo_seed"]))
     first, second, other = (workspace(tmp_path / name) for name in ("first", "second", "other"))
     finish((first.argv(*args), tmp_path / "p1"), (second.argv(*args), tmp_path / "p2"))
     assert_same_table(second.runs(), first.runs())

@@ -244,15 +244,19 @@ def test_bfloat16_step_is_close_to_float32(clusters, kind):
     assert all(p.dtype == torch.float32 for p in net.parameters())
 
 
-def test_auto_precision_is_resolved_and_reported(clusters):
-    ranked, pairs, _ = clusters
-    from genil.core.reward.config import cpu_has_amx
+@pytest.mark.parametrize("amx,expected", [(True, "bfloat16"), (False, "float32")])
+def test_auto_precision_is_resolved_and_reported(clusters, monkeypatch, amx, expected):
+    """``auto`` means bfloat16 on a CPU with AMX tiles and float32 elsewhere; the report says which ran."""
+    import genil.core.reward.config as reward_config
 
+    ranked, pairs, _ = clusters
     assert RewardConfig().precision == "float32"  # the default: the same numbers on every CPU
+    monkeypatch.setattr(reward_config, "cpu_has_amx", lambda: amx)
     auto = small_mlp_config(epochs=1, precision="auto")
-    assert auto.resolved_precision() == ("bfloat16" if cpu_has_amx() else "float32")
+    assert auto.resolved_precision() == expected
+    assert small_mlp_config(epochs=1, precision="float32").resolved_precision() == "float32"
     _, report = train_reward(ranked, pairs, "mlp", (DIM,), None, auto, np.random.default_rng(0))
-    assert report.precision == auto.resolved_precision()
+    assert report.precision == expected
     _, report = train_reward(ranked, pairs, "mlp", (DIM,), None, small_mlp_config(epochs=1), np.random.default_rng(0))
     assert report.precision == "float32"
 
@@ -598,3 +602,39 @@ def test_non_finite_states_and_divergence_are_reported(clusters):
             small_mlp_config(learning_rate=1e35, precision="float32"),
             np.random.default_rng(0),
         )
+
+
+class Shifted(torch.nn.Module):
+    """``inner``'s per-state reward plus a constant ``offset``: the level the pair loss cannot see."""
+
+    def __init__(self, inner: torch.nn.Module, offset: float):
+        super().__init__()
+        self.inner, self.offset = inner, offset
+
+    def forward(self, obs):
+        return self.inner(obs) + self.offset
+
+
+@pytest.mark.parametrize("offset", [-37.5, -1.0, 0.25, 12.0])
+def test_a_constant_added_to_every_reward_leaves_the_equal_length_pair_loss_and_its_gradient_unchanged(clusters, offset):
+    """Both snippets of a pair have one length L (``sample_snippet_pairs``), so each predicted return moves by L * c
+    and their difference, all the Bradley-Terry loss reads, does not: the preferences never fix the per-step level.
+
+    On a task that terminates (Hopper falls) PPO reads that level as an alive bonus of arbitrary sign and size.
+    """
+    ranked, pairs, _ = clusters
+    assert np.all(pairs.length > 0)
+    which = np.arange(len(pairs.label))
+    torch.manual_seed(0)
+    net = MlpReward(DIM, hidden=16, layers=2)
+    results = []
+    for model in (net, Shifted(net, offset)):
+        net.zero_grad()
+        stats = accumulate_pair_gradients(model, ranked, pairs, which, 10_000)
+        results.append((stats.loss, stats.correct, torch.cat([p.grad.reshape(-1).clone() for p in net.parameters()])))
+    (loss, correct, grad), (shifted_loss, shifted_correct, shifted_grad) = results
+    assert shifted_loss == pytest.approx(loss, rel=1e-4, abs=1e-6) and shifted_correct == correct
+    torch.testing.assert_close(shifted_grad, grad, rtol=1e-3, atol=1e-5)
+    returns, shifted = snippet_returns(net, ranked, pairs), snippet_returns(Shifted(net, offset), ranked, pairs)
+    torch.testing.assert_close(shifted - returns, torch.from_numpy(offset * np.stack([pairs.length] * 2, 1)).float(),
+                               rtol=1e-4, atol=1e-3)

@@ -84,7 +84,12 @@ def kill_mid_trial(load_study, workers: list[subprocess.Popen], timeout: float =
             pid = int(trial.user_attrs.get("worker", ":0").rsplit(":", 1)[1])
             if complete and trial.intermediate_values and pid in by_pid:
                 by_pid[pid].send_signal(signal.SIGSTOP)
-                if load_study().trials[trial.number].state == TrialState.RUNNING:
+                try:
+                    running = load_study().trials[trial.number].state == TrialState.RUNNING
+                except BaseException:
+                    by_pid[pid].send_signal(signal.SIGCONT)  # never leave a frozen worker behind a failing look
+                    raise
+                if running:
                     by_pid[pid].send_signal(signal.SIGKILL)
                     by_pid[pid].wait(timeout=30)
                     return {t.number: (t.value, t.params) for t in complete}, trial.number
@@ -293,11 +298,11 @@ def test_sweep_command_writes_trial_table_heldout_and_summary(sweep_cache, tmp_p
     assert "seeds: study has [0, 1]" in capsys.readouterr().err
 
 
-def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path):
+def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path, processes):
     """Two workers started at once on the default embedded SQLite storage (the journal is tested below)."""
     results = tmp_path / "results"
     command = _worker(sweep_cache, results, "--trials", "4", "--seeds", "1", "--heldout-seeds", "0", "--heartbeat", "2")
-    workers = [subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers = [processes(command, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
                for _ in range(2)]
     outputs = [w.communicate(timeout=120) for w in workers]
     assert [w.returncode for w in workers] == [0, 0], [err[-2000:] for _, err in outputs]
@@ -313,7 +318,7 @@ def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path):
     assert table["state"].isin(["COMPLETE", "PRUNED"]).sum() == 4
 
 
-def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
+def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path, processes):
     # Own run cache (the demos are shared): trials that earlier tests already ran would finish from
     # the cache in milliseconds, and the kill below would land after the trial it aimed at had ended.
     cache = tmp_path / "cache"
@@ -322,7 +327,7 @@ def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path):
     journal = tmp_path / "study.log"
     command = _worker(cache, tmp_path / "results", "--trials", "4", "--seeds", "2", "--heldout-seeds", "0",
                       "--storage", f"journal:{journal}", "--heartbeat", "0.5")
-    worker = subprocess.Popen(command, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = processes(command, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         before, killed = kill_mid_trial(lambda: _journal_study(journal) if journal.exists() else None, [worker], 90)
     finally:
