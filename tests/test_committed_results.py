@@ -10,6 +10,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -67,8 +68,29 @@ def regenerated(tmp_path_factory):
     ("paper_figures/small/table1_small.md",) * 2,
 ])
 def test_committed_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
-    ours, committed = (regenerated / regenerated_path).read_text(), (ROOT / committed_path).read_text()
-    assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
+    assert_view_regenerates(regenerated / regenerated_path, ROOT / committed_path)
+
+
+VIEW_RTOL = 1e-9
+"""A CSV view's full-precision numbers may differ in their last bits between CPU types (BLAS kernels, e.g. in the
+MixedLM fit); its text, and every Markdown view (rounded numbers), must be identical."""
+
+
+def assert_view_regenerates(ours: Path, committed: Path) -> None:
+    """``ours`` (regenerated) equals the committed view: byte for byte, or for a CSV cell for cell with numbers to
+    :data:`VIEW_RTOL`."""
+    stale = f"{committed.relative_to(ROOT)} is stale: regenerate it with the commands in the README's Results section"
+    if committed.suffix != ".csv":
+        assert ours.read_text() == committed.read_text(), stale
+        return
+    mine, theirs = pd.read_csv(ours), pd.read_csv(committed)
+    assert list(mine.columns) == list(theirs.columns) and mine.shape == theirs.shape, stale
+    for column in mine.columns:
+        if pd.api.types.is_float_dtype(theirs[column]) and pd.api.types.is_float_dtype(mine[column]):
+            np.testing.assert_allclose(mine[column], theirs[column], rtol=VIEW_RTOL, atol=1e-12, equal_nan=True,
+                                       err_msg=f"{stale} (column {column})")
+        else:
+            assert mine[column].astype(str).tolist() == theirs[column].astype(str).tolist(), f"{stale} (column {column})"
 
 
 def assert_readme_quotes_table1(table1: str, readme: str) -> None:

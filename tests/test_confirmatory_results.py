@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from test_committed_results import assert_readme_quotes_table1
+from test_committed_results import assert_readme_quotes_table1, assert_view_regenerates
 
 from genil.cli import main as genil_main
 from genil.core.data import DemoSet
@@ -151,8 +151,7 @@ def regenerated(tmp_path_factory):
 
 @pytest.mark.parametrize("regenerated_path, committed_path", VIEWS)
 def test_committed_confirmatory_view_is_what_its_command_regenerates(regenerated, regenerated_path, committed_path):
-    ours, committed = (regenerated / regenerated_path).read_text(), (ROOT / committed_path).read_text()
-    assert ours == committed, f"{committed_path} is stale: regenerate it with the commands in the README's Results section"
+    assert_view_regenerates(regenerated / regenerated_path, ROOT / committed_path)
 
 
 def _results_section() -> str:
@@ -213,3 +212,17 @@ def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readm
     readme = " ".join((ROOT / "README.md").read_text().split("a supplementary `oracle` shows")[1].split("\n## ")[0].split())
     assert f"average a true return of {mean_return}" in readme
     assert f"mean score is {iqm} (mean {mean} {ci})" in readme
+
+
+def test_the_hopper_leaderboard_shows_what_counting_steps_scores_beside_each_spearman(regenerated, runs, markdown_tables):
+    """Hopper's "Spearman of length alone" is the mean ``spearman_length_only`` of each method's runs: ~0.99, at or
+    above every method's plain Spearman, so there a reward's Spearman says what length already says."""
+    board = (regenerated / "results" / "confirmatory" / PRESET / "LEADERBOARD.md").read_text()
+    table = markdown_tables(board.split("### hopper\n")[1].split("\n### ")[0])[0]
+    header, rows = table[0], {r[1]: r for r in table[1:]}
+    alone, spearman = header.index("Spearman of length alone"), header.index("Spearman")
+    extrapolation = runs[(runs["task"] == "hopper") & (runs["stage"] == "extrapolation")]
+    for method in ("genil", "trex", "drex"):
+        values = extrapolation.loc[(extrapolation["method"] == method) & (extrapolation["metric"] == "spearman_length_only"), "value"]
+        assert len(values) == 20 and rows[f"`{method}`"][alone] == f"{values.mean():.2f}"
+        assert float(rows[f"`{method}`"][alone]) >= float(rows[f"`{method}`"][spearman])

@@ -257,7 +257,16 @@ def test_sigterm_to_a_grid_parent_stops_its_workers(tmp_path):
         parent.wait()
 
 
-def test_an_interrupted_journal_trial_is_queued_again(tmp_path):
+@pytest.fixture
+def sigint_interrupts():
+    """SIGINT raises KeyboardInterrupt in this test, as in a terminal, even where the suite was started in the
+    background (a shell starts background jobs with SIGINT ignored, and Python keeps an inherited SIG_IGN)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_an_interrupted_journal_trial_is_queued_again(tmp_path, sigint_interrupts):
     """SIGINT during a trial (as to a worker on a journal storage): its parameters run again, as after SIGTERM."""
     storage = optuna.storages.JournalStorage(JournalFileBackend(str(tmp_path / "study.log")))
     calls = []

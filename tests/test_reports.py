@@ -19,7 +19,8 @@ from genil.views.reports import comparison_paths, fmt, write_comparison
 ROOT = Path(__file__).resolve().parent.parent
 
 BOARD_HEADER = ["rank", "method", "mean score", "95% CI", "IQM calibrated", "IQM score (demonstrators)", "demonstrators × seeds", "ICC", "effective n",
-                "demonstrators", "mean return", "Spearman", "Kendall", "partial Spearman (length)", "Spearman above good",
+                "demonstrators", "mean return", "Spearman", "Spearman of length alone", "Kendall", "partial Spearman (length)",
+                "Spearman above good",
                 "above good ranked above"]
 
 
@@ -45,7 +46,9 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
     scores = [float(r[2]) for r in table[1:]]
     assert scores == sorted(scores, reverse=True)
     by_method = {r[1]: r for r in table[1:]}
-    assert by_method["`bc`"][11:] == ["—"] * 5 and by_method["`bc`"][6] == "2 × 1"
+    assert by_method["`bc`"][11:] == ["—"] * 6 and by_method["`bc`"][6] == "2 × 1"
+    length_alone = table[0].index("Spearman of length alone")
+    assert all(r[length_alone] == "—" for r in table[1:]), "every HalfCheetah episode lasts 1000 steps: length ranks nothing"
     extrapolation = runs[(runs["stage"] == "extrapolation") & (runs["variant"] == "default")]
     for column, name in (("spearman_above_good", "Spearman above good"),
                          ("frac_above_good_ranked_above", "above good ranked above")):

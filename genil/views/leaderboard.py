@@ -118,8 +118,9 @@ def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, cal
     ranked = sorted(methods, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
     rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
     header = ["rank", "method", SCORE_NAME[unit], "95% CI", "IQM calibrated", "IQM score (demonstrators)",
-              "demonstrators × seeds", "ICC", "effective n", "demonstrators", "mean return", "Spearman", "Kendall",
-              "partial Spearman (length)", "Spearman above good", "above good ranked above"]
+              "demonstrators × seeds", "ICC", "effective n", "demonstrators", "mean return", "Spearman",
+              "Spearman of length alone", "Kendall", "partial Spearman (length)", "Spearman above good",
+              "above good ranked above"]
     text = f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
     references = [[f"`{m}`", *cells] for _, m, cells in entries if m in CALIBRATION]
     if references:
@@ -225,6 +226,10 @@ def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: st
         "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over runs; "
         "**partial Spearman (length)** controls for episode length. "
         f"{MISSING} for BC, which learns no reward.",
+        "- **Spearman of length alone**: what ranking the same unseen trajectories by their episode length scores "
+        "(the same for every method of a demonstrator; mean over the runs): where a better policy also survives "
+        "longer (Hopper) a reward that only counts steps reaches it, so a Spearman is read against it; "
+        f"{MISSING} where every episode has one length (HalfCheetah) or for BC.",
         "- **Spearman above good**: the same Spearman among the unseen trajectories whose true return exceeds "
         "the good demo's; **above good ranked above**: the fraction of them whose learned return exceeds the good "
         f"demo's; mean over the runs where defined, {MISSING} where none is (fewer than 3 such trajectories, "

@@ -47,8 +47,10 @@ CORRELATIONS = ("spearman", "kendall", "partial_spearman_length")
 """Extrapolation correlations on all unseen trajectories."""
 BEYOND_DEMO = ("spearman_above_good", "frac_above_good_ranked_above")
 """Beyond-demo metrics (see :func:`genil.core.metrics.beyond_demo_metrics`)."""
-BOARD_METRICS = (*CORRELATIONS, *BEYOND_DEMO)
-"""Extrapolation metrics shown beside the policy scores (mean over runs)."""
+LENGTH_ONLY = "spearman_length_only"
+"""What ranking the unseen trajectories by episode length alone scores (:func:`genil.core.metrics.length_confound_baseline`)."""
+BOARD_METRICS = (CORRELATIONS[0], LENGTH_ONLY, *CORRELATIONS[1:], *BEYOND_DEMO)
+"""Extrapolation metrics shown beside the policy scores (mean over runs), counting steps beside the Spearman."""
 N_RESAMPLES = 2000
 CONFIDENCE = 0.95
 MISSING = "—"
