@@ -120,12 +120,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if chosen:
             raise GenilError(f"compare --plan runs the plan's own comparisons, metrics and unit; drop {' '.join(chosen)} "
                              "(or leave out --plan for an exploratory comparison)")
-        plan = load_plan(args.plan or default_plan_path(args.results_dir, args.preset))
+        plan = load_plan(args.plan or default_plan_path(args.results_dir, args.preset or "smoke"))
+        if args.preset is not None and args.preset != plan.preset:
+            raise GenilError(f"the plan {plan.path} is for preset {plan.preset!r}, not --preset {args.preset}; a plan "
+                             "names its own preset: drop --preset, or pass a plan of that preset")
         print(write_plan_report(plan, args.results_dir))
         return 0
     if args.a is None or args.b is None:
         raise GenilError("compare needs --a and --b (or --plan [PATH] to run the pre-specified analysis)")
-    print(write_comparison(args.results_dir, args.preset, args.a, args.b, metric=args.metric or "normalized_score",
+    print(write_comparison(args.results_dir, args.preset or "smoke", args.a, args.b, metric=args.metric or "normalized_score",
                            seed=args.bootstrap_seed, unit=args.unit or "demonstrator"))
     return 0
 
@@ -235,7 +238,7 @@ def _add_compare(sub) -> None:
                                               "<results-dir>/<preset>/analysis.toml) and write its one report")
     _unit(compare)
     _view(compare)
-    compare.set_defaults(func=cmd_compare)
+    compare.set_defaults(func=cmd_compare, preset=None)  # None: smoke, or with --plan the plan's own preset
 
 
 def _add_plan(sub) -> None:

@@ -18,6 +18,8 @@ notes) until the rest exist, so no verdict comes from an interim look.
 
 from __future__ import annotations
 
+import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from genil.configuration.registry import PRESETS, REGISTRY
+from genil.core.tasks import TASKS
 from genil.estimators.paired import compare_paired, paired_verdict
 from genil.estimators.significance import AGGREGATE, holm_correct
 from genil.infra.errors import DataError, GenilError
@@ -39,11 +43,16 @@ FAMILIES = ("tasks", "plan")
 PerTask = tuple[tuple[str, tuple[int, ...]], ...]  # ((task, (demonstrator seed, ...)), ...)
 KEYS = {"name", "description", "preset", "method", "tasks", "demonstrators", "test", "alpha", "family",
         "min_demonstrators", "report", "metrics", "margins", "comparisons"}
+REPORT_NAME = re.compile(r"analysis_[a-z0-9_]+\.md")
+"""A report is ``analysis_<name>.md`` (its CSV beside it): in the preset folder, and never a table's or another view's
+name (``runs.csv``, ``LEADERBOARD.md``, ``compare_*.md``, ...), so a plan cannot overwrite them."""
+MAX_MARGIN = 1e6
+"""Largest equivalence margin taken (in the metric's units); larger ones overflow the TOST's arithmetic."""
 
 
 def parse_demonstrators(text: str, where: str) -> tuple[int, ...]:
-    """``"0-4"`` / ``"5-24"`` / ``"0, 2, 5-9"`` as sorted demonstrator seeds."""
-    seeds: set[int] = set()
+    """``"0-4"`` / ``"5-24"`` / ``"0, 2, 5-9"`` as sorted demonstrator seeds; a seed named twice is an error."""
+    seeds: list[int] = []
     for part in filter(None, (p.strip() for p in text.split(","))):
         low, _, high = part.partition("-")
         try:
@@ -52,9 +61,13 @@ def parse_demonstrators(text: str, where: str) -> tuple[int, ...]:
             raise GenilError(f"{where}: demonstrators {text!r} is not a list of seeds or ranges like \"5-24\"") from None
         if first < 0 or last < first:
             raise GenilError(f"{where}: demonstrator range {part!r} must run from a seed >= 0 upwards")
-        seeds.update(range(first, last + 1))
+        seeds += range(first, last + 1)
     if not seeds:
         raise GenilError(f"{where}: demonstrators is empty; give seeds like \"0-4\"")
+    if len(set(seeds)) < len(seeds):
+        twice = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise GenilError(f"{where}: demonstrators {text!r} names {', '.join(map(str, twice))} more than once; "
+                         "give each seed once")
     return tuple(sorted(seeds))
 
 
@@ -114,41 +127,100 @@ def _demonstrators(value: object, tasks: tuple[str, ...], path: Path) -> tuple[P
     return per_task, "; ".join(f"{task} {value[task]}" for task in tasks)
 
 
-def load_plan(path: Path) -> AnalysisPlan:
-    """Read and check a plan file; every problem is one error naming the file and the field."""
-    path = Path(path)
+def _read(path: Path) -> dict:
+    """The plan file's TOML, or one error saying why it cannot be read."""
+    if path.is_dir():
+        raise GenilError(f"analysis plan {path} is a directory; pass the plan file (e.g. {path / PLAN_FILE})")
     try:
-        raw = tomllib.loads(path.read_text())
+        text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
         raise GenilError(f"analysis plan {path} does not exist; pass --plan PATH (see the README)") from None
+    except UnicodeDecodeError as error:
+        raise GenilError(f"analysis plan {path} is not UTF-8 text (byte 0x{error.object[error.start]:02x} at offset "
+                         f"{error.start}); save it as UTF-8") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise GenilError(f"analysis plan {path} is not valid TOML ({error})") from None
+
+
+def _text(raw: dict, key: str, path: Path, choices: tuple[str, ...] | None = None) -> str:
+    """``raw[key]``: one line of text (one of ``choices`` if given)."""
+    value = raw.get(key, "")
+    _require(isinstance(value, str) and value.isprintable(), path,
+             f"{key} must be one line of text, got {value!r}")
+    if choices is not None:
+        _require(value in choices, path, f"{key} must be one of {list(choices)}, got {value!r}")
+    return value
+
+
+def _names(value: object, key: str, path: Path, choices: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """A non-empty list of distinct names (from ``choices`` if given)."""
+    _require(isinstance(value, list) and all(isinstance(v, str) for v in value), path,
+             f"{key} must be a list of names like [\"a\", \"b\"], got {value!r}")
+    _require(bool(value), path, f"{key} is empty; name at least one")
+    _require(len(set(value)) == len(value), path,
+             f"{key} names {sorted({v for v in value if value.count(v) > 1})} more than once; give each once")
+    if choices is not None:
+        unknown = [v for v in value if v not in choices]
+        _require(not unknown, path, f"{key}: unknown {unknown}; choose from {list(choices)}")
+    return tuple(value)
+
+
+def _margins(value: object, metrics: tuple[str, ...], path: Path) -> tuple[tuple[str, float], ...]:
+    """The ``[margins]`` table: metric -> a finite number in (0, MAX_MARGIN]."""
+    _require(isinstance(value, dict), path, f"margins must be a [margins] table of metric = number, got {value!r}")
+    _require(set(value) <= set(metrics), path, f"margins for metrics not in metrics: {sorted(set(value) - set(metrics))}")
+    for metric, margin in value.items():
+        _require(isinstance(margin, int | float) and not isinstance(margin, bool)
+                 and math.isfinite(margin) and 0 < margin <= MAX_MARGIN, path,
+                 f"margins.{metric} must be a number in (0, {MAX_MARGIN:g}], got {margin!r}")
+    return tuple((metric, float(margin)) for metric, margin in value.items())
+
+
+def _comparisons(value: object, method: str, metrics: tuple[str, ...], path: Path) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """The ``[[comparisons]]``: each another registered method and some of the plan's metrics, each method once."""
+    _require(isinstance(value, list) and bool(value) and all(isinstance(e, dict) for e in value), path,
+             "no [[comparisons]]; name at least one (against = \"trex\", metrics = [...])")
+    comparisons = []
+    for entry in value:
+        _require(set(entry) == {"against", "metrics"}, path, "each [[comparisons]] has exactly 'against' and 'metrics'")
+        against = _text(entry, "against", path, tuple(REGISTRY))
+        _require(against != method, path, f"a comparison is against another method than {method!r}")
+        chosen = _names(entry["metrics"], f"the comparison with {against!r}: metrics", path)
+        _require(set(chosen) <= set(metrics), path,
+                 f"the comparison with {against!r} names metrics outside metrics: {sorted(set(chosen) - set(metrics))}")
+        comparisons.append((against, chosen))
+    againsts = [a for a, _ in comparisons]
+    _require(len(set(againsts)) == len(againsts), path,
+             f"[[comparisons]] against {sorted({a for a in againsts if againsts.count(a) > 1})} more than once; "
+             "give each method one comparison")
+    return tuple(comparisons)
+
+
+def load_plan(path: Path) -> AnalysisPlan:
+    """Read and check a plan file as a typed schema; every problem is one error naming the file and the field."""
+    path = Path(path)
+    raw = _read(path)
     _require(not (set(raw) - KEYS), path, f"unknown key(s) {sorted(set(raw) - KEYS)}; known: {sorted(KEYS)}")
     _require(not (missing := sorted(KEYS - {"description"} - set(raw))), path, f"missing key(s) {missing}")
-    _require(raw["test"] in TESTS, path, f"test must be one of {list(TESTS)}, got {raw['test']!r}")
-    _require(raw["family"] in FAMILIES, path, f"family must be one of {list(FAMILIES)}, got {raw['family']!r}")
+    name, description = _text(raw, "name", path), _text(raw, "description", path)
+    preset_name, method = _text(raw, "preset", path, PRESETS), _text(raw, "method", path, tuple(REGISTRY))
+    test, family = _text(raw, "test", path, TESTS), _text(raw, "family", path, FAMILIES)
     _require(isinstance(raw["alpha"], float) and 0.0 < raw["alpha"] < 1.0, path,
              f"alpha must be a number in (0, 1), got {raw['alpha']!r}")
-    _require(isinstance(raw["min_demonstrators"], int) and raw["min_demonstrators"] >= 2, path,
-             "min_demonstrators must be an integer >= 2")
-    metrics = list(raw["metrics"])
-    margins = dict(raw["margins"])
-    _require(set(margins) <= set(metrics), path, f"margins for metrics not in metrics: {sorted(set(margins) - set(metrics))}")
-    _require(all(isinstance(v, int | float) and v > 0 for v in margins.values()), path, "every margin must be > 0")
-    comparisons = []
-    for entry in raw["comparisons"]:
-        _require(set(entry) == {"against", "metrics"}, path, "each [[comparisons]] has exactly 'against' and 'metrics'")
-        _require(set(entry["metrics"]) <= set(metrics), path,
-                 f"comparison with {entry['against']!r} names metrics outside metrics: {entry['metrics']}")
-        comparisons.append((str(entry["against"]), tuple(entry["metrics"])))
-    _require(bool(comparisons), path, "no [[comparisons]]; name at least one")
-    _require(str(raw["report"]).endswith(".md") and "/" not in str(raw["report"]), path,
-             "report must be a file name ending in .md (written beside the results table)")
-    tasks = tuple(raw["tasks"])
-    return AnalysisPlan(path, str(raw["name"]), str(raw.get("description", "")), str(raw["preset"]), str(raw["method"]),
-                        tasks, *_demonstrators(raw["demonstrators"], tasks, path), raw["test"], float(raw["alpha"]),
-                        raw["family"], int(raw["min_demonstrators"]), str(raw["report"]),
-                        tuple((k, float(v)) for k, v in margins.items()), tuple(comparisons))
+    _require(isinstance(raw["min_demonstrators"], int) and not isinstance(raw["min_demonstrators"], bool)
+             and 2 <= raw["min_demonstrators"] <= 10**6, path, "min_demonstrators must be an integer in 2..1000000")
+    report = _text(raw, "report", path)
+    _require(REPORT_NAME.fullmatch(report) is not None, path,
+             f"report must be a file name analysis_<name>.md (lower-case letters, digits, _), got {report!r}; it is "
+             "written in the preset folder beside the results table, never over a table or another view")
+    tasks = _names(raw["tasks"], "tasks", path, tuple(TASKS))
+    metrics = _names(raw["metrics"], "metrics", path)
+    margins = _margins(raw["margins"], metrics, path)
+    comparisons = _comparisons(raw["comparisons"], method, metrics, path)
+    return AnalysisPlan(path, name, description, preset_name, method, tasks, *_demonstrators(raw["demonstrators"], tasks, path),
+                        test, float(raw["alpha"]), family, int(raw["min_demonstrators"]), report, margins, comparisons)
 
 
 def default_plan_path(results_dir: Path, preset: str) -> Path:
