@@ -14,6 +14,7 @@ from pathlib import Path
 
 from genil.configuration.arguments import (
     DEFAULT_RESULTS,
+    DEMONSTRATOR_SEED,
     Parser,
     add_device,
     add_methods,
@@ -25,6 +26,7 @@ from genil.configuration.arguments import (
     add_stage,
     add_tasks,
     default_cache,
+    whole_number,
 )
 from genil.configuration.registry import method_names
 from genil.infra.errors import GenilError
@@ -141,8 +143,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     if not 0.0 < args.power < 1.0 or not 0.0 < args.alpha < 1.0:
         raise GenilError(f"--power and --alpha must lie in (0, 1), got {args.power} and {args.alpha}")
-    if args.seeds_per_demonstrator is not None and args.seeds_per_demonstrator < 1:
-        raise GenilError(f"--seeds-per-demonstrator must be >= 1, got {args.seeds_per_demonstrator}")
+    if args.a == args.b:
+        raise GenilError(f"plan compares two methods; --a and --b are both {args.a!r}")
     rows, tasks, _ = comparison_rows(args.results_dir, args.preset, args.a, args.b, args.metric)
     table, m = plan_rows(unit_means(rows[np.isfinite(rows["value"])]), a=args.a, b=args.b, power=args.power,
                          alpha=args.alpha, seeds=args.seeds_per_demonstrator, tasks=tasks)
@@ -187,7 +189,7 @@ def _add_run(sub) -> None:
     add_tasks(run, "--task", required=True)
     add_methods(run, "--method", required=True)
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--demo-seed", type=int, default=None,
+    run.add_argument("--demo-seed", type=DEMONSTRATOR_SEED, default=None,
                      help="demonstrator seed (default: seed mod demos.n_demonstrators)")
     add_stage(run, "extrapolation")
     run.add_argument("--variant", default=None, help="label for the rows (default: 'default', or the overrides)")
@@ -201,11 +203,11 @@ def _add_grid(sub) -> None:
     add_tasks(grid, required=True)
     add_methods(grid, default=method_names(), help="(default: every registered method but the calibration rows)")
     grid.add_argument("--seeds", nargs="+", type=int, default=[0])
-    grid.add_argument("--demo-seeds", nargs="+", type=int, default=None,
+    grid.add_argument("--demo-seeds", nargs="+", type=DEMONSTRATOR_SEED, default=None,
                       help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
                            "s mod demos.n_demonstrators)")
     add_stage(grid, "all")
-    grid.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
+    grid.add_argument("--jobs", type=whole_number("--jobs", 1, 1024), default=1, help="local worker processes (default: 1)")
     grid.add_argument("--storage", default=None,
                       help="Optuna storage shared by many workers (sqlite:///grid.db, postgresql://..., journal:path)")
     grid.add_argument("--study-name", default="genil-grid", help="study name on --storage (default: genil-grid)")
@@ -246,7 +248,7 @@ def _add_plan(sub) -> None:
     _compared(plan, required=True, metric="normalized_score")
     plan.add_argument("--power", type=float, default=0.8, help="power asked for (default: 0.8)")
     plan.add_argument("--alpha", type=float, default=0.05, help="family-wise level before Holm (default: 0.05)")
-    plan.add_argument("--seeds-per-demonstrator", type=int, default=None,
+    plan.add_argument("--seeds-per-demonstrator", type=whole_number("--seeds-per-demonstrator", 1, 10**6), default=None,
                       help="seeds per demonstrator of the planned run (default: the pilot's)")
     _view(plan)
     plan.set_defaults(func=cmd_plan)

@@ -61,3 +61,25 @@ def test_argument_names_match_the_registries():
     from genil.pipeline.runner import STAGES as RUN_STAGES
 
     assert TASK_NAMES == tuple(TASKS) and STAGES is RUN_STAGES
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["grid", "--tasks", "halfcheetah", "--jobs", "0"], "argument --jobs: --jobs must be an integer in 1..1024, got 0"),
+    (["grid", "--tasks", "halfcheetah", "--jobs", "-3"], "--jobs must be an integer in 1..1024, got -3"),
+    (["grid", "--tasks", "hopper", "--jobs", "٣"], "--jobs must be an integer, got '٣'"),
+    (["run", "--task", "hopper", "--method", "genil", "--torch-threads", "-5"], "--torch-threads must be an integer in 1..1024"),
+    (["demos", "--task", "hopper", "--jobs", "0"], "--jobs must be an integer in 1..1024, got 0"),
+    (["demos", "--task", "hopper", "--demo-seeds", "-2"], "a demonstrator seed must be an integer in 0.."),
+    (["demos", "export", "--task", "hopper", "--demo-seed", "-1", "--to", "x"], "a demonstrator seed must be an integer in 0.."),
+    (["run", "--task", "hopper", "--method", "genil", "--demo-seed", "-1"], "a demonstrator seed must be an integer in 0.."),
+    (["grid", "--tasks", "hopper", "--demo-seeds", "1_000"], "a demonstrator seed must be an integer, got '1_000'"),
+    (["demos", "archive", "--task", "hopper", "--demo-seeds", "0", "0"], "--demo-seeds lists 0 more than once; give each once"),
+    (["plan", "--a", "genil", "--b", "genil"], "plan compares two methods; --a and --b are both 'genil'"),
+    (["plan", "--a", "genil", "--b", "trex", "--seeds-per-demonstrator", "99999999999999999999999"],
+     "--seeds-per-demonstrator must be an integer in 1..1000000"),
+])
+def test_counts_and_seeds_out_of_range_are_one_error_before_anything_runs(argv, message, tmp_path, capsys):
+    assert main([*argv, *(["--results-dir", str(tmp_path)] if argv[0] != "demos" or argv[1] == "archive" else [])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1, err
+    assert not any(tmp_path.iterdir()), "nothing is written"

@@ -52,6 +52,27 @@ def one_of(kind: str, known: Callable[[], Sequence[str]]) -> Callable[[str], str
     return check
 
 
+def whole_number(kind: str, low: int, high: int = 2**63 - 1) -> Callable[[str], int]:
+    """An argparse ``type=`` for an integer in ``low..high`` (ASCII digits only: ``٣`` or ``1_000`` are refused)."""
+
+    def check(text: str) -> int:
+        stripped = text.strip()
+        digits = stripped[1:] if stripped[:1] in "+-" else stripped
+        if not (digits.isascii() and digits.isdigit()):
+            raise argparse.ArgumentTypeError(f"{kind} must be an integer, got {text!r}")
+        value = int(stripped)
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{kind} must be an integer in {low}..{high}, got {text}")
+        return value
+
+    check.__name__ = kind
+    return check
+
+
+#: A demonstrator seed as the commands take it (``run --demo-seed`` refuses a negative one the same way).
+DEMONSTRATOR_SEED = whole_number("a demonstrator seed", 0)
+
+
 def default_cache() -> Path:
     return Path(os.environ.get("GENIL_CACHE_DIR", Path.home() / ".cache" / "genil-bench"))
 
@@ -76,7 +97,8 @@ def add_cache_dir(parser: argparse.ArgumentParser) -> None:
 
 
 def add_torch_threads(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per process (default: 1)")
+    parser.add_argument("--torch-threads", type=whole_number("--torch-threads", 1, 1024), default=1,
+                        help="torch threads per process (default: 1)")
 
 
 def add_quiet(parser: argparse.ArgumentParser) -> None:

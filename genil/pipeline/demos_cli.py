@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from genil.configuration.arguments import (
+    DEMONSTRATOR_SEED,
     add_cache_dir,
     add_device,
     add_overrides,
@@ -13,6 +14,7 @@ from genil.configuration.arguments import (
     add_results_dir,
     add_run_options,
     add_tasks,
+    whole_number,
 )
 from genil.infra.errors import GenilError
 
@@ -92,7 +94,9 @@ def cmd_demos_export(args: argparse.Namespace) -> int:
 def cmd_demos_archive(args: argparse.Namespace) -> int:
     from genil.configuration.config import resolve_config
     from genil.pipeline.demo_archive import archive_demos
+    from genil.pipeline.grid import check_unique
 
+    check_unique("--demo-seeds", args.demo_seeds)
     config = resolve_config(args.preset, args.task, args.overrides)
     for path in archive_demos(config, args.cache_dir, args.results_dir, args.demo_seeds):
         print(path)
@@ -114,9 +118,10 @@ def cmd_demos_restore(args: argparse.Namespace) -> int:
 def add_demos(sub) -> None:
     demos = sub.add_parser("demos", help="train the PPO demonstrators, record their demo sets (cached), report them")
     add_tasks(demos, "--task", help="the task (required)")
-    demos.add_argument("--demo-seeds", nargs="+", type=int, default=None,
+    demos.add_argument("--demo-seeds", nargs="+", type=DEMONSTRATOR_SEED, default=None,
                        help="demonstrator seeds (default: 0 .. demos.n_demonstrators - 1)")
-    demos.add_argument("--jobs", type=int, default=1, help="demonstrators trained at once (default: 1)")
+    demos.add_argument("--jobs", type=whole_number("--jobs", 1, 1024), default=1,
+                       help="demonstrators trained at once (default: 1)")
     add_run_options(demos)
     add_device(demos)
     add_overrides(demos)
@@ -134,7 +139,7 @@ def add_demos(sub) -> None:
     imports.set_defaults(func=cmd_demos_import)
     exports = demos_sub.add_parser("export", help="write a cached demo set as a folder `demos import` reads")
     add_tasks(exports, "--task", required=True)
-    exports.add_argument("--demo-seed", type=int, default=0, help="the demonstrator seed (default: 0)")
+    exports.add_argument("--demo-seed", type=DEMONSTRATOR_SEED, default=0, help="the demonstrator seed (default: 0)")
     add_preset(exports)
     add_overrides(exports, "the demos.* overrides the set was made with (repeatable)")
     exports.add_argument("--to", type=Path, required=True, metavar="DIR", help="a new (or empty) folder")
@@ -143,7 +148,7 @@ def add_demos(sub) -> None:
     archive = demos_sub.add_parser("archive", help="copy cached demo sets to <results>/<preset>/demo_sets/, to commit "
                                                    "beside the rows they make")
     add_tasks(archive, "--task", required=True)
-    archive.add_argument("--demo-seeds", nargs="+", type=int, required=True, help="the demonstrator seeds")
+    archive.add_argument("--demo-seeds", nargs="+", type=DEMONSTRATOR_SEED, required=True, help="the demonstrator seeds")
     add_preset(archive)
     add_overrides(archive, "the demos.* overrides the sets were made with (repeatable)")
     add_results_dir(archive)
