@@ -25,7 +25,16 @@ from typing import TYPE_CHECKING
 import pandas as pd
 
 from genil.cli import guarded
-from genil.configuration.arguments import Parser, add_overrides, add_run_options, add_stage, add_tasks, default_cache
+from genil.configuration.arguments import (
+    DEMONSTRATOR_SEED,
+    Parser,
+    add_overrides,
+    add_run_options,
+    add_stage,
+    add_tasks,
+    default_cache,
+    whole_number,
+)
 from genil.configuration.variants import variant_label
 from genil.infra.errors import DataError
 from genil.infra.results import PARAMETERS_FILE, UNIT, describe_available, read_parameters, table_path, with_parameters
@@ -45,10 +54,12 @@ def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], pres
     """GenIL cells of the grid: per step the override ``genetic.crossover_step=K`` plus ``overrides`` (given to
     every step; together they are the rows' variant label; :func:`per_seed` reads K from the runs' parameter
     column). ``demo_seeds``: demonstrators crossed with ``seeds`` (None: seed s on demonstrator s mod n)."""
-    from genil.pipeline.grid import (
-        expand,  # here, not at the top: Figure 4 imports this module and must not import torch
+    from genil.pipeline.grid import (  # here, not at the top: Figure 4 imports this module and must not import torch
+        check_unique,
+        expand,
     )
 
+    check_unique("--steps", steps)
     cells: list[RunSpec] = []
     for step in steps:
         changes = [f"{FIELD}={step}", *overrides]
@@ -86,13 +97,14 @@ def per_seed(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = No
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="python -m ablations.crossover_size", description=__doc__.splitlines()[0])
     add_tasks(parser, default=["halfcheetah"])
-    parser.add_argument("--steps", nargs="+", type=int, default=list(DEFAULT_STEPS), help="crossover step sizes K")
+    parser.add_argument("--steps", nargs="+", type=whole_number("a crossover step", 1), default=list(DEFAULT_STEPS),
+                        help="crossover step sizes K, each once")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--demo-seeds", nargs="+", type=int, default=None,
+    parser.add_argument("--demo-seeds", nargs="+", type=DEMONSTRATOR_SEED, default=None,
                         help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
                              "s mod demos.n_demonstrators)")
     add_stage(parser, "all")  # Figure 4 needs the policy stage
-    parser.add_argument("--jobs", type=int, default=1, help="local worker processes (default: 1)")
+    parser.add_argument("--jobs", type=whole_number("--jobs", 1, 1024), default=1, help="local worker processes (default: 1)")
     add_overrides(parser, "another config override for every step, e.g. --set policy.n_models=3 (repeatable)")
     add_run_options(parser)
     return parser

@@ -79,7 +79,7 @@ def test_bad_step_is_a_clear_error(smoke_results, capsys) -> None:
             "--cache-dir", str(smoke_results.cache_dir), "--quiet"]
     assert crossover_size.main(argv) == 2
     message = capsys.readouterr().err
-    assert message.startswith("error: ") and "genetic.crossover_step" in message
+    assert message.startswith("error: ") and "a crossover step must be an integer in 1.." in message
 
 
 def test_runs_record_their_step_as_a_typed_parameter(smoke_results) -> None:
@@ -116,3 +116,10 @@ def test_a_two_override_variant_is_its_own_line_in_the_crossover_view(tmp_path) 
            for row in summary.itertuples(index=False)}
     assert got == {(3, None, 0): 2.0, (3, None, 1): 6.0, (3, 0.1, 0): 15.0, (9, None, 0): 2.0}
     assert crossover_size.per_seed(tmp_path, "smoke", steps=[9])["step"].tolist() == [9]
+
+
+def test_a_step_given_twice_is_one_error_before_anything_runs(tmp_path, capsys) -> None:
+    argv = ["--steps", "3", "3", "--results-dir", str(tmp_path / "results"), "--cache-dir", str(tmp_path / "cache")]
+    assert crossover_size.main(argv) == 2
+    assert capsys.readouterr().err.strip() == "error: --steps lists 3 more than once; give each once"
+    assert not (tmp_path / "results").exists() and not (tmp_path / "cache").exists()
