@@ -49,7 +49,6 @@ from genil.pipeline.demos import DEMOS_CODE_VERSION, demos_key  # noqa: E402
 DEFAULT_SEEDS = 20
 SABOTAGE_SEEDS = 5
 """Each sabotage is measured at seeds 0..4 (the guard seed among them) and proves a band only at all five."""
-ROOT = guard.TESTS_DIR.parent
 TABLE = guard.TESTS_DIR / "regression_floors.md"
 
 
@@ -297,7 +296,7 @@ def regenerate_fixtures(names, write: bool, log) -> int:
             log(f"{name}: {demos_command(old)}")
             subprocess.run([sys.executable, "-m", "genil", "demos", "--task", old["task"], "--preset", old["preset"],
                             "--demo-seeds", str(old["demo_seed"]), "--cache-dir", str(Path(tmp) / "cache"),
-                            "--results-dir", str(Path(tmp) / "results"), "--quiet"], check=True, cwd=ROOT)
+                            "--results-dir", str(Path(tmp) / "results"), "--quiet"], check=True, cwd=guard.ROOT)
             made = next((Path(tmp) / "cache" / "demos" / old["task"]).glob(f"{old['demos_key']}*/demos.npz"), None)
             made = made or next((Path(tmp) / "cache" / "demos" / old["task"]).glob("*/demos.npz"))
             entry = manifest_entry(old, made, code_version())

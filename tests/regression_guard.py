@@ -1,23 +1,24 @@
-"""The extrapolation regression guard: committed demo fixtures, floors, sabotages and the one comparison.
+"""The extrapolation regression guard: committed demo fixtures, bands, sabotages and the one comparison.
 
 Shared by ``tests/test_regression_guard.py`` (the CI check and its sabotage
 tests), ``tests/test_reliability.py`` and ``tests/refresh_floors.py`` (the
-command that re-measures the floors). Not collected by pytest itself.
+command that re-measures the bands). Not collected by pytest itself.
 
 * Fixtures are named ``<task>_<preset>`` (``tests/data/manifest.json``): demo sets
   written by ``python -m genil demos``, each with its task, preset, demonstrator
   seed, demo cache key, size and sha256. The ``smoke`` ones are quick; the ``small``
   ones are where a method's defining step shows: on ``halfcheetah_small`` GenIL's
-  offspring lift its extrapolation clearly above T-REX's, on ``hopper_small``
-  (an archived confirmatory demo set) they do on a length-free metric.
+  offspring lift its extrapolation above T-REX's, on ``hopper_small`` (an archived
+  confirmatory demo set) they lower a length-controlled correlation below T-REX's.
 * :func:`seeded_cache` verifies a fixture's checksum and puts it where the
   demo cache expects it, so a run goes through the production path
   (:func:`genil.pipeline.runner.execute`: cache lookup, method ``fit``, extrapolation
   stage, tidy rows) without training a demonstrator.
 * :func:`check_floors` is the guard's comparison; the real test and the
   sabotage tests both call it, so the sabotage tests prove that it can fail.
-* :data:`SABOTAGES` break one method's defining step each; each floor names the
-  sabotages that push it at least one margin below (``proven_by``).
+* :data:`SABOTAGES` break one method's defining step each; each band names the
+  sabotages that land a margin outside it at every sabotage seed (``proven_by``)
+  and those that land outside it by less (``tripped_by``).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ MANIFEST = DATA_DIR / "manifest.json"
 FLOORS = TESTS_DIR / "regression_floors.toml"
 REMEASURE = "python tests/refresh_floors.py --write"
 
-#: The margin rule (``floor_of``): ``margin = max(SD_MULTIPLIER * sd, MIN_MARGIN)``. Pinned here and in the
+#: The margin rule (:func:`band_of`): ``margin = max(SD_MULTIPLIER * sd, MIN_MARGIN)``. Pinned here and in the
 #: floors file; tests/test_regression_guard.py fails when the file was measured under another rule.
 SD_MULTIPLIER = 3.0
 MIN_MARGIN = 0.05
