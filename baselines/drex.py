@@ -72,7 +72,7 @@ class DREX:
     def fit(self, demos: Demonstrations, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
         policy = train_bc(demos.good, task, config.bc, rng)
         levels = sorted(config.drex.noise_levels, reverse=True)
-        observations, ranks, origins, returns = [], [], [], {}
+        observations, ranks, origins, terminated, returns = [], [], [], [], {}
         for rank, noise in enumerate(levels):
             venv = task.make_vec_env(1, child_seed(rng), max_episode_steps=config.drex.max_episode_steps)
             episodes = record_episodes(
@@ -85,8 +85,9 @@ class DREX:
             observations += [t.observations for t in episodes]
             ranks += [float(rank)] * len(episodes)
             origins += [f"noise={noise}"] * len(episodes)
+            terminated += [t.terminated for t in episodes]
             returns[str(noise)] = [t.episode_return for t in episodes]
         log(f"{task.name}: D-REX rollouts at noise {levels}")
-        ranked = RankedSet.from_observations(observations, ranks, origins=origins)
+        ranked = RankedSet.from_observations(observations, ranks, origins=origins, terminated=terminated)
         # The rollouts' true returns are logged for diagnosis only; the learner never sees them.
         return learn_reward(ranked, task, config, rng, log, {"rollout_true_returns": returns})

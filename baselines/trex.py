@@ -27,5 +27,6 @@ class TREX:
     sections = ("snippets", "reward")
 
     def fit(self, demos: StateOnlyDemos, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
-        ranked = RankedSet.from_observations([demos.bad, demos.good], [0.0, 1.0], origins=["demo", "demo"])
+        ranked = RankedSet.from_observations([demos.bad, demos.good], [0.0, 1.0], origins=["demo", "demo"],
+                                             terminated=[demos.bad_terminated, demos.good_terminated])
         return learn_reward(ranked, task, config, rng, log)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
-from genil.core.ranking import SnippetConfig, sample_snippet_pairs
+from genil.core.snippets import SnippetConfig, sample_snippet_pairs
 
 
 def _halfcheetah_demos():

@@ -35,7 +35,7 @@ CHILD = r'''
 import json, resource, sys
 import numpy as np, torch
 from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
-from genil.core.ranking import SnippetConfig, sample_snippet_pairs
+from genil.core.snippets import SnippetConfig, sample_snippet_pairs
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.training import train_reward
 from genil.core.tasks import get_task

@@ -43,10 +43,11 @@ import torch
 import torch.nn.functional as F
 from scipy.stats import spearmanr
 
-from genil.core.ranking import RankedSet, RankedTrajectory, SnippetConfig, sample_snippet_pairs
+from genil.core.ranking import RankedSet, RankedTrajectory
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.nets import make_reward_net
 from genil.core.reward.training import train_reward
+from genil.core.snippets import SnippetConfig, sample_snippet_pairs
 
 DIM = 17
 LENGTH = 1000

@@ -40,7 +40,8 @@ from genil.configuration.config import preset
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
-from genil.pipeline.rl import LearnedRewardVecEnv, train_policy
+from genil.pipeline.learned_reward_env import LearnedRewardVecEnv
+from genil.pipeline.rl import train_policy
 
 TASK = "halfcheetah"
 STEPS = 8192  # env steps per PPO run (updates x n_envs x n_steps, n_steps = 1024)

@@ -34,7 +34,10 @@ def test_save_load_round_trip(tmp_path, obs_shape, dtype):
 
 def test_state_only_view_hides_actions_rewards_and_unseen():
     view = demo_set().observations_only()
-    assert set(vars(view)) == {"task", "bad", "good"}
+    assert set(vars(view)) == {"task", "bad", "good", "bad_terminated", "good_terminated"}
+    source = demo_set()
+    assert (view.bad_terminated, view.good_terminated) == (source.trajectories[source.bad].terminated,
+                                                           source.trajectories[source.good].terminated)
     for name in ("actions", "rewards", "episode_return", "unseen", "trajectories"):
         assert not hasattr(view, name)
     with pytest.raises(ValueError):

@@ -50,7 +50,11 @@ def test_every_method_writes_tidy_rows(halfcheetah_results):
         metrics = set(runs[(runs.method == method) & (runs.stage == "extrapolation")]["metric"])
         assert {"pearson", "spearman", "kendall", "partial_spearman_length", "ratio", "residual_std"} <= metrics
     policy = runs[runs.stage == "policy"]
-    assert set(policy["metric"]) == {"return_mean", "return_std", "normalized_score", "episode_length_mean"}
+    assert set(policy["metric"]) == {"return_mean", "return_std", "normalized_score", "episode_length_mean",
+                                     "ppo_reward_per_step"}
+    level = policy[policy.metric == "ppo_reward_per_step"]
+    assert set(level["method"]) == {"genil", "trex", "drex"}, "PPO on a learned reward only: not BC's policy"
+    assert np.isfinite(level["value"]).all()
     assert set(policy[policy.method == "genil"]["trial"]) == {0, 1}, "n_models PPO models per learned reward"
     assert runs[runs.method == "bc"]["stage"].eq("policy").all(), "BC has no reward to extrapolate"
     points = load_points(results_dir, "smoke")

@@ -7,7 +7,7 @@ import pytest
 
 from genil.core.data import DemoSet, Trajectory
 from genil.core.tasks import get_task
-from genil.pipeline.probes import probe_metrics, probe_results, probe_rollouts
+from genil.pipeline.probes import probe_metrics, probe_names, probe_results, probe_rollouts
 
 
 def _constant(value: float, length: int = 10, reward: float = 0.5) -> Trajectory:
@@ -50,6 +50,23 @@ def test_mujoco_probe_rollouts_are_the_scripted_policies_and_fixed_per_seed():
         np.testing.assert_array_equal(again[name].observations, trajectory.observations)
     other = probe_rollouts(task, seed=4, horizon=40)
     assert not np.array_equal(other["random"].actions, random)
+
+
+def test_hopper_adds_a_fallen_probe_that_lies_on_the_ground_for_the_whole_horizon():
+    """Hopper terminates when it falls: ``random`` is its early end, ``fallen`` the same actions with termination
+    off, so the learned reward is scored on lying down as well; HalfCheetah, which never terminates, has no
+    ``fallen``."""
+    hopper = get_task("hopper")
+    assert hopper.terminates_when_unhealthy and not get_task("halfcheetah").terminates_when_unhealthy
+    assert probe_names(hopper) == ("zero", "random", "alternating", "fallen")
+    rollouts = probe_rollouts(hopper, seed=0, horizon=300)
+    assert rollouts["random"].terminated and len(rollouts["random"]) < 100, "the early end"
+    fallen = rollouts["fallen"]
+    assert not fallen.terminated and len(fallen) == 300
+    height = fallen.observations[:, 0]  # Hopper-v5's first observation: the torso's height
+    assert (height[-100:] < 0.7).all(), "below Hopper's healthy height: lying, not hopping"
+    scores = probe_metrics(lambda states: np.ones(len(states)), rollouts, rollouts["random"], rollouts["zero"])
+    assert scores["probe_fallen_learned_return"] == 300.0
 
 
 def test_atari_probes_are_noop_and_random():

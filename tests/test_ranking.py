@@ -5,13 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from genil.core.ranking import (
-    RankedSet,
-    RankedTrajectory,
-    SnippetConfig,
-    SnippetPairs,
-    sample_snippet_pairs,
-)
+from genil.core.ranking import RankedSet, RankedTrajectory
+from genil.core.snippets import SnippetConfig, SnippetPairs, sample_snippet_pairs
 from genil.infra.errors import ConfigError, DataError
 
 
@@ -227,3 +222,43 @@ def test_snippet_pairs_must_fit_the_ranked_set():
         ranked, SnippetConfig(n_pairs=200, min_length=50, max_length=60), np.random.default_rng(0)
     )
     sampled.check_fits(ranked)
+
+
+def test_absorbing_snippets_run_past_a_terminated_end_only_and_rank_its_padding_as_its_last_step():
+    rng = np.random.default_rng(0)
+    states = [rng.normal(size=(n, 3)).astype(np.float32) for n in (15, 80, 60)]
+    ranked = RankedSet.from_observations(states, [0.0, 2.0, 1.0], terminated=[True, False, True])
+    config = SnippetConfig(n_pairs=500, min_length=5, max_length=20, termination="absorbing")
+    pairs = sample_snippet_pairs(ranked, config, np.random.default_rng(1))
+    pairs.check_fits(ranked)
+    ends = pairs.start + pairs.length[:, None]
+    past = ends > ranked.lengths[pairs.trajectory]
+    assert past.any() and ranked.terminated[pairs.trajectory[past]].all(), "only terminated trajectories overrun"
+    assert (ends <= ranked.lengths[pairs.trajectory] + config.max_length - 1).all()
+    real = pairs.real_steps(ranked, np.arange(len(pairs)))
+    assert (real.max(axis=1) > 0).all(), "pairs of two wholly absorbing snippets are dropped"
+    indices, segments = pairs.flat_indices(ranked, np.arange(len(pairs)))
+    np.testing.assert_array_equal(np.bincount(segments, minlength=2 * len(pairs)), real.reshape(-1))
+    for p in range(len(pairs)):  # labels from ranks padded with the trajectory's last rank
+        sums = []
+        for side in (0, 1):
+            t = ranked.trajectories[pairs.trajectory[p, side]]
+            padded = np.concatenate([t.ranks, np.full(config.max_length, t.ranks[-1])])
+            sums.append(padded[pairs.start[p, side]: pairs.start[p, side] + pairs.length[p]].sum())
+        assert pairs.label[p] == int(sums[1] > sums[0])
+    cut = sample_snippet_pairs(ranked, SnippetConfig(n_pairs=500, min_length=5, max_length=20),
+                               np.random.default_rng(1))
+    assert not cut.absorbing and (cut.start + cut.length[:, None] <= ranked.lengths[cut.trajectory]).all()
+    with pytest.raises(DataError, match="runs past the end"):
+        SnippetPairs(pairs.trajectory, pairs.start, pairs.length, pairs.label).check_fits(ranked)
+
+
+def test_an_offspring_ends_in_a_termination_when_its_shorter_parent_did():
+    from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
+
+    rng = np.random.default_rng(0)
+    bad, good = rng.normal(size=(30, 3)).astype(np.float32), rng.normal(size=(90, 3)).astype(np.float32)
+    for flags in [(True, False), (False, False)]:
+        ranked, _ = breed(initial_ranked_set(bad, good, GeneticConfig(), flags), GeneticConfig(), np.random.default_rng(1))
+        offspring = ranked.trajectories[2:]
+        assert all(len(t) == 30 for t in offspring) and all(t.terminated == flags[0] for t in offspring)

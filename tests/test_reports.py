@@ -19,7 +19,8 @@ from genil.views.reports import comparison_paths, fmt, write_comparison
 ROOT = Path(__file__).resolve().parent.parent
 
 BOARD_HEADER = ["rank", "method", "mean score", "95% CI", "IQM calibrated", "IQM score (demonstrators)", "demonstrators × seeds", "ICC", "effective n",
-                "demonstrators", "mean return", "Spearman", "Spearman of length alone", "Kendall", "partial Spearman (length)",
+                "demonstrators", "mean return", "episode length", "collapsed", "PPO reward per step", "Spearman",
+                "Spearman of length alone", "Kendall", "partial Spearman (length)",
                 "Spearman above good",
                 "above good ranked above"]
 
@@ -46,7 +47,18 @@ def test_leaderboard_on_smoke_runs(smoke_results, markdown_tables, capsys) -> No
     scores = [float(r[2]) for r in table[1:]]
     assert scores == sorted(scores, reverse=True)
     by_method = {r[1]: r for r in table[1:]}
-    assert by_method["`bc`"][11:] == ["—"] * 6 and by_method["`bc`"][6] == "2 × 1"
+    assert by_method["`bc`"][14:] == ["—"] * 6 and by_method["`bc`"][6] == "2 × 1"
+    level, collapsed, length = (table[0].index(name) for name in ("PPO reward per step", "collapsed", "episode length"))
+    assert by_method["`bc`"][level] == "—", "BC trains no PPO on a learned reward"
+    policy = runs[(runs["stage"] == "policy") & (runs["variant"] == "default")]
+    for method in ("genil", "trex", "drex", "bc"):
+        mine = policy[policy["method"] == method]
+        scores = mine[mine["metric"] == "normalized_score"].groupby(["demonstrator", "seed"])["value"].mean()
+        assert by_method[f"`{method}`"][collapsed] == f"{int((scores < 0).sum())}/{len(scores)}"
+        assert by_method[f"`{method}`"][length] == fmt(mine.loc[mine["metric"] == "episode_length_mean", "value"].mean(), 0)
+        if method != "bc":
+            levels = mine[mine["metric"] == "ppo_reward_per_step"].groupby(["demonstrator", "seed"])["value"].mean()
+            assert len(levels) == 2 and by_method[f"`{method}`"][level] == fmt(float(np.median(levels)), 3)
     length_alone = table[0].index("Spearman of length alone")
     assert all(r[length_alone] == "—" for r in table[1:]), "every HalfCheetah episode lasts 1000 steps: length ranks nothing"
     extrapolation = runs[(runs["stage"] == "extrapolation") & (runs["variant"] == "default")]

@@ -13,7 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from genil.core.ranking import RankedSet, RankedTrajectory, SnippetConfig, SnippetPairs, sample_snippet_pairs
+from genil.core.ranking import RankedSet, RankedTrajectory
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.engine import (
     accumulate_pair_gradients,
@@ -25,6 +25,7 @@ from genil.core.reward.engine import (
 from genil.core.reward.model import RewardModel
 from genil.core.reward.nets import CnnReward, MlpReward, make_reward_net
 from genil.core.reward.training import train_reward
+from genil.core.snippets import SnippetConfig, SnippetPairs, sample_snippet_pairs
 from genil.infra.errors import ConfigError, DataError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -540,7 +541,8 @@ MEMORY_SCRIPT = textwrap.dedent(
     import resource, sys
     import numpy as np, torch
     torch.set_num_threads(2)
-    from genil.core.ranking import RankedSet, SnippetConfig, sample_snippet_pairs
+    from genil.core.ranking import RankedSet
+    from genil.core.snippets import SnippetConfig, sample_snippet_pairs
     from genil.core.reward.config import RewardConfig
     from genil.core.reward.training import train_reward
 
@@ -638,3 +640,52 @@ def test_a_constant_added_to_every_reward_leaves_the_equal_length_pair_loss_and_
     returns, shifted = snippet_returns(net, ranked, pairs), snippet_returns(Shifted(net, offset), ranked, pairs)
     torch.testing.assert_close(shifted - returns, torch.from_numpy(offset * np.stack([pairs.length] * 2, 1)).float(),
                                rtol=1e-4, atol=1e-3)
+
+
+def falling_set(seed: int = 0, bad_length: int = 25, good_length: int = 200) -> RankedSet:
+    """Bad and good demos whose states come from ONE distribution; only the bad one ends early, in a fall.
+
+    Nothing in a state tells the demos apart: all a reward can learn from their ranking is that staying up beats
+    falling, i.e. its per-step level relative to the absorbing state.
+    """
+    rng = np.random.default_rng(seed)
+    states = [rng.normal(size=(n, DIM)).astype(np.float32) for n in (bad_length, good_length)]
+    return RankedSet.from_observations(states, [0.0, 1.0], terminated=[True, False])
+
+
+def test_absorbing_pairs_feel_a_constant_offset_in_proportion_to_their_real_steps():
+    """With ``termination = "absorbing"`` a snippet's absorbing steps add 0, so a constant c added to the reward
+    of every real state moves a snippet's return by c * (its real steps) and a pair whose snippets differ in
+    real steps no longer has an offset-free loss: the preferences fix the level."""
+    ranked = falling_set()
+    pairs = sample_snippet_pairs(ranked, SnippetConfig(n_pairs=400, min_length=10, max_length=30,
+                                                       termination="absorbing"), np.random.default_rng(0))
+    real = pairs.real_steps(ranked, np.arange(len(pairs)))
+    assert pairs.absorbing and (real[:, 0] != real[:, 1]).any() and (real.max(axis=1) > 0).all()
+    torch.manual_seed(0)
+    net = MlpReward(DIM, hidden=16, layers=2)
+    returns, shifted = snippet_returns(net, ranked, pairs), snippet_returns(Shifted(net, 3.0), ranked, pairs)
+    torch.testing.assert_close(shifted - returns, torch.from_numpy(3.0 * real).float(), rtol=1e-4, atol=1e-3)
+    which = np.arange(len(pairs))
+    losses = [float(accumulate_pair_gradients(model, ranked, pairs, which, 10_000).loss)
+              for model in (net, Shifted(net, 3.0))]
+    assert abs(losses[1] - losses[0]) > 1e-2
+
+
+def test_the_bad_demos_early_end_ranks_below_staying_up_with_an_absorbing_state():
+    """Trained on :func:`falling_set` with an absorbing state, the reward learns a positive per-step level on
+    states it never saw (staying up pays), and the bad demo's early end scores below a window of the good demo of
+    the same length. (Cut at the trajectory's end, the pairs never see the fall: the level is free, as
+    ``test_a_constant_added_to_every_reward_leaves_the_equal_length_pair_loss_and_its_gradient_unchanged`` shows.)"""
+    ranked = falling_set()
+    config = SnippetConfig(n_pairs=600, min_length=10, max_length=30, termination="absorbing")
+    pairs = sample_snippet_pairs(ranked, config, np.random.default_rng(0))
+    model, report = train_reward(ranked, pairs, "mlp", (DIM,), None, small_mlp_config(epochs=5),
+                                 np.random.default_rng(0))
+    assert report.records[-1].heldout_acc > 0.8
+    fresh = np.random.default_rng(7).normal(size=(4000, DIM)).astype(np.float32)
+    assert float(np.mean(model.per_step_rewards(fresh))) > 0.1, "staying up pays against the absorbing state's 0"
+    bad, good = (ranked.gather(t.indices) for t in ranked.trajectories)
+    window = config.max_length
+    early_end = model.per_step_rewards(bad[-window // 2:]).sum()  # its last steps, then absorbing steps of 0
+    assert early_end < model.per_step_rewards(good[:window]).sum()

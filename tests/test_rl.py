@@ -12,8 +12,9 @@ from genil.core.reward.config import RewardConfig
 from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
 from genil.infra.errors import ConfigError
+from genil.pipeline.learned_reward_env import LearnedRewardVecEnv, RelabelRollout
 from genil.pipeline.ppo_numpy import NumpyPPO
-from genil.pipeline.rl import LearnedRewardVecEnv, RelabelRollout, TrainedPolicy, evaluate
+from genil.pipeline.rl import LATE_FRACTION, TrainedPolicy, evaluate
 from genil.pipeline.rollouts import record_episodes
 
 
@@ -93,7 +94,17 @@ def test_return_std_scaling_matches_a_step_by_step_running_std_and_control_cost_
         running = np.where(dones[t], 0.0, running)
     assert any(d.any() for d in dones), "episodes end inside the window, so resets are exercised"
     np.testing.assert_allclose(got, np.array(expected), rtol=1e-5)
+    np.testing.assert_allclose(wrapped.reward_per_step, [got[:6].mean(), got[6:].mean()], rtol=1e-5)
     wrapped.close()
+
+
+@pytest.mark.parametrize(("levels", "expected"), [([], None), ([3.0], 3.0), ([1.0] * 8 + [2.0, 4.0], 3.0),
+                                                  ([5.0] * 9 + [2.0, 3.0, 4.0], 3.0)])
+def test_a_runs_ppo_reward_level_is_the_mean_over_the_last_fifth_of_its_rollouts(levels, expected):
+    """LATE_FRACTION = 0.2 of the rollouts, rounded up, at least one; None when PPO trained on the true reward."""
+    assert LATE_FRACTION == 0.2
+    trained = TrainedPolicy(model=None, reward_per_step=levels)
+    assert trained.late_reward_per_step() == (None if expected is None else pytest.approx(expected))
 
 
 def test_return_std_scaling_keeps_the_sign():

@@ -24,8 +24,8 @@ from typing import Any, Literal
 from genil.configuration.dataclass_io import field_values, parse_value, to_plain
 from genil.configuration.presets import preset_values
 from genil.configuration.registry import REGISTRY, method_class
-from genil.core.ranking import SnippetConfig
 from genil.core.reward.config import RewardConfig
+from genil.core.snippets import SnippetConfig
 from genil.core.tasks import get_task
 from genil.infra.checks import bounded, check_fields
 from genil.infra.errors import ConfigError, require
@@ -150,7 +150,7 @@ class PolicyConfig(_UpdateBudget):
     """PPO on a learned reward, evaluated on the true return.
 
     ``n_models`` PPO policies are trained per learned reward (the paper's
-    "five models in each trial"). ``reward_scaling`` (see :mod:`genil.pipeline.rl`):
+    "five models in each trial"). ``reward_scaling`` (see :mod:`genil.pipeline.learned_reward_env`):
     ``return_std`` divides the learned reward by a running std of its
     discounted return; ``step_std_clip`` divides each ensemble member's reward
     by its own running per-step std and clips it to +-10 (the T-REX reference
@@ -368,7 +368,7 @@ def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> d
     return data
 
 
-KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False}
+KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False, "termination": "cut"}
 """Fields added after cache keys existed, left out of a key at the value every older key meant (so keys stay)."""
 
 

@@ -88,12 +88,16 @@ class StateOnlyDemos:
     """The two demonstrations as states only (imitation from observation).
 
     ``bad`` and ``good`` are read-only (T, *obs_shape) arrays; there are no
-    actions, rewards or returns here to read.
+    actions, rewards or returns here to read. ``bad_terminated`` /
+    ``good_terminated``: the demo's episode ended in a terminal state (Hopper
+    fell), not at a time limit; what an observer of the episode sees.
     """
 
     task: str
     bad: np.ndarray
     good: np.ndarray
+    bad_terminated: bool = False
+    good_terminated: bool = False
 
     @property
     def observation_shape(self) -> tuple[int, ...]:
@@ -109,7 +113,8 @@ class Demonstrations:
     good: Trajectory
 
     def observations_only(self) -> StateOnlyDemos:
-        return StateOnlyDemos(self.task, _read_only(self.bad.observations), _read_only(self.good.observations))
+        return StateOnlyDemos(self.task, _read_only(self.bad.observations), _read_only(self.good.observations),
+                              self.bad.terminated, self.good.terminated)
 
     @property
     def observation_shape(self) -> tuple[int, ...]:

@@ -107,9 +107,11 @@ class GeneticLog:
     rejected_quota_full: int
 
 
-def initial_ranked_set(bad_obs: np.ndarray, good_obs: np.ndarray, config: GeneticConfig) -> RankedSet:
-    """The two demos, (T_bad, *obs_shape) and (T_good, *obs_shape), with ranks 0 and R."""
-    return RankedSet.from_observations([bad_obs, good_obs], ranks=[0.0, float(config.n_ranks)])
+def initial_ranked_set(bad_obs: np.ndarray, good_obs: np.ndarray, config: GeneticConfig,
+                       terminated: tuple[bool, bool] = (False, False)) -> RankedSet:
+    """The two demos, (T_bad, *obs_shape) and (T_good, *obs_shape), with ranks 0 and R; ``terminated``: whether
+    each (bad, good) ended in a terminal state."""
+    return RankedSet.from_observations([bad_obs, good_obs], ranks=[0.0, float(config.n_ranks)], terminated=terminated)
 
 
 def crossover_and_mutate(
@@ -178,7 +180,9 @@ def breed(demos: RankedSet, config: GeneticConfig, rng: np.random.Generator) -> 
         open_slots = np.flatnonzero(inside & (accepted < quotas))
         if len(open_slots):
             accepted[open_slots[0]] += 1
-            population.append(Offspring(origin="offspring", parents=(first, second), **child))
+            population.append(Offspring(origin="offspring", parents=(first, second),
+                                        terminated=_ends_in_termination(population[first], population[second]),
+                                        **child))
         else:
             rejected["quota_full" if inside.any() else "outside_intervals"] += 1
     log = _log(attempts, accepted, rejected)
@@ -195,6 +199,13 @@ def breed(demos: RankedSet, config: GeneticConfig, rng: np.random.Generator) -> 
             log,
         )
     return demos.with_trajectories(population[len(demos.trajectories) :]), log
+
+
+def _ends_in_termination(x: RankedTrajectory, y: RankedTrajectory) -> bool:
+    """An offspring is as long as its shorter parent, so it ends where that parent ended: in a terminal state if
+    a parent of its length terminated."""
+    length = min(len(x), len(y))
+    return any(parent.terminated for parent in (x, y) if len(parent) == length)
 
 
 def _log(attempts: int, accepted: np.ndarray, rejected: dict[str, int]) -> GeneticLog:

@@ -18,6 +18,7 @@ Two env modes:
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass
 from typing import Literal
@@ -50,6 +51,15 @@ def _make_mujoco(env_id: str, **kwargs) -> gym.Env:
     return gym.make(env_id, **kwargs)
 
 
+@functools.cache
+def _terminates_when_unhealthy(env_id: str) -> bool:
+    env = _make_mujoco(env_id)
+    try:
+        return bool(getattr(env.unwrapped, "_terminate_when_unhealthy", False))
+    finally:
+        env.close()
+
+
 @dataclass(frozen=True)
 class Task:
     """One benchmark task.
@@ -65,6 +75,12 @@ class Task:
     mask_top_rows: int = 0
     mask_bottom_rows: int = 0
     sticky_action_probability: float = 0.25
+
+    @property
+    def terminates_when_unhealthy(self) -> bool:
+        """A MuJoCo task whose episode ends when the body falls (gymnasium's ``terminate_when_unhealthy``, read
+        from the env), so an episode's length says how long it stayed up."""
+        return self.domain == "mujoco" and _terminates_when_unhealthy(self.env_id)
 
     @property
     def reward_net(self) -> Literal["mlp", "cnn"]:
@@ -89,10 +105,15 @@ class Task:
             mask[ATARI_SCREEN - self.mask_bottom_rows :] = 0.0
         return mask
 
-    def make_env(self, *, training: bool = False, max_episode_steps: int | None = None) -> gym.Env:
-        """One unstacked env (Atari frames are (84, 84, 1)); stacking is done by the VecEnv."""
+    def make_env(self, *, training: bool = False, max_episode_steps: int | None = None, terminate: bool = True) -> gym.Env:
+        """One unstacked env (Atari frames are (84, 84, 1)); stacking is done by the VecEnv.
+
+        ``terminate=False``: a task that :attr:`terminates_when_unhealthy` goes on after a fall (the reward probes'
+        ``fallen``); on other tasks it changes nothing.
+        """
         if self.domain == "mujoco":
-            env = _make_mujoco(self.env_id, max_episode_steps=max_episode_steps)
+            keep_going = {} if terminate or not self.terminates_when_unhealthy else {"terminate_when_unhealthy": False}
+            env = _make_mujoco(self.env_id, max_episode_steps=max_episode_steps, **keep_going)
         else:
             import ale_py
             from stable_baselines3.common.atari_wrappers import AtariWrapper
@@ -121,8 +142,10 @@ class Task:
         *,
         training: bool = False,
         max_episode_steps: int | None = None,
+        terminate: bool = True,
     ):
-        """A seeded ``DummyVecEnv`` with a ``Monitor`` per env (true episode returns in infos).
+        """A seeded ``DummyVecEnv`` with a ``Monitor`` per env (true episode returns in infos); ``terminate``: as
+        in :meth:`make_env`.
 
         Atari envs are frame-stacked to (84, 84, 4). ``DummyVecEnv`` is used
         throughout: on 2 cores it beats ``SubprocVecEnv`` for MuJoCo.
@@ -132,7 +155,7 @@ class Task:
 
         def factory(index: int):
             def make() -> gym.Env:
-                env = Monitor(self.make_env(training=training, max_episode_steps=max_episode_steps))
+                env = Monitor(self.make_env(training=training, max_episode_steps=max_episode_steps, terminate=terminate))
                 env.action_space.seed(seed + index)
                 return env
 

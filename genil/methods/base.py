@@ -39,9 +39,10 @@ import torch
 
 from genil.core.cloning import ClonedPolicy
 from genil.core.data import Demonstrations, StateOnlyDemos
-from genil.core.ranking import RankedSet, sample_snippet_pairs
+from genil.core.ranking import RankedSet
 from genil.core.reward.model import RewardModel
 from genil.core.reward.training import train_reward
+from genil.core.snippets import sample_snippet_pairs
 from genil.core.tasks import Task
 from genil.infra.devices import selected_device
 from genil.infra.errors import DataError

@@ -35,6 +35,7 @@ class GenIL:
         return {"genetic": dict(n_offspring=6, n_ranks=4, crossover_step=9)}
 
     def fit(self, demos: StateOnlyDemos, task: Task, config: ExperimentConfig, rng: np.random.Generator, log: Log) -> LearnedReward:
-        ranked, genetic_log = breed(initial_ranked_set(demos.bad, demos.good, config.genetic), config.genetic, rng)
+        initial = initial_ranked_set(demos.bad, demos.good, config.genetic, (demos.bad_terminated, demos.good_terminated))
+        ranked, genetic_log = breed(initial, config.genetic, rng)
         log(f"{task.name}: GA accepted {len(ranked.trajectories) - 2} offspring in {genetic_log.attempts} attempts")
         return learn_reward(ranked, task, config, rng, log, {"genetic": dataclasses.asdict(genetic_log)})

@@ -73,7 +73,7 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
             continue
         started = time.perf_counter()
         eval_seed = derive_seed("evaluate", spec.task, spec.seed, trial)
-        shared = None
+        shared, level = None, None
         if isinstance(learned, LearnedPolicy):
             act = learned.policy.act
         else:
@@ -90,6 +90,7 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
             trained = train_policy(task, config.policy, seed, log, reward_fn=reward_fn)
             trained.save(directory, trial)
             act = trained.act(deterministic)
+            level = trained.late_reward_per_step()
         evaluation = evaluate(task, act, config.policy.eval_episodes, eval_seed, config.policy.max_episode_steps)
         record = {
             "trial": trial,
@@ -98,6 +99,8 @@ def policy_stage(run: RunContext, learned: Learned, log: Log) -> list[dict]:
             "seconds": round(time.perf_counter() - started, 2),
             "hardware": hardware(selected_device()),
         }
+        if level is not None:
+            record["ppo_reward_per_step"] = level
         write_json(path, record)
         if shared is not None:
             with locked(shared):

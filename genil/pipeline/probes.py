@@ -7,6 +7,13 @@ both, so every method of a seed scores the same rollouts:
 * MuJoCo: ``zero`` (all-zero actions: stand still), ``random`` (uniform in the
   action box) and ``alternating`` (every action dimension at its bound, the
   sign flipping every step: maximal-magnitude flailing);
+* MuJoCo tasks that end when the body falls (Hopper) add ``fallen``: the
+  ``random`` actions in the same env with termination off, so after its fall
+  the body lies (or flails) on the ground for the whole horizon. There the
+  ``random`` probe is the *early end*: its episode terminates within tens of
+  steps. Together they show the learned reward's per-step level: a reward
+  that rates ``fallen`` near or above the good demo pays for lying down, and
+  one that rates the early end above the bad demo pays for falling sooner;
 * Atari: ``noop`` (action 0) and ``random`` (uniform over the actions).
 
 Each probe is one episode, cut at the longer demo's length, so a probe and the
@@ -35,6 +42,8 @@ from genil.infra.seeding import derive_seed, make_rng
 from genil.pipeline.rollouts import Act, record_episodes
 
 MUJOCO_PROBES = ("zero", "random", "alternating")
+FALLING_PROBES = ("fallen",)
+"""Added on tasks that terminate when unhealthy: actions as ``random``, with termination off."""
 ATARI_PROBES = ("noop", "random")
 ROLE_PREFIX = "probe_"
 """Probe points in ``extrapolation_points`` have role ``probe_<name>``."""
@@ -43,7 +52,9 @@ RewardFn = Callable[[np.ndarray], np.ndarray]
 
 
 def probe_names(task: Task) -> tuple[str, ...]:
-    return ATARI_PROBES if task.domain == "atari" else MUJOCO_PROBES
+    if task.domain == "atari":
+        return ATARI_PROBES
+    return MUJOCO_PROBES + FALLING_PROBES if task.terminates_when_unhealthy else MUJOCO_PROBES
 
 
 def probe_policy(name: str, action_space: spaces.Space, rng: np.random.Generator) -> Act:
@@ -57,7 +68,7 @@ def probe_policy(name: str, action_space: spaces.Space, rng: np.random.Generator
         low, high = action_space.low[None], action_space.high[None]
         if name == "zero":
             return lambda obs: np.zeros_like(low)
-        if name == "random":
+        if name in ("random", "fallen"):
             return lambda obs: rng.uniform(low, high).astype(low.dtype)
         if name == "alternating":
             steps = itertools.count()
@@ -70,7 +81,7 @@ def probe_rollouts(task: Task, seed: int, horizon: int) -> dict[str, Trajectory]
     rollouts = {}
     for name in probe_names(task):
         env_seed = derive_seed("probe", task.name, seed, name)
-        venv = task.make_vec_env(1, env_seed, max_episode_steps=horizon)
+        venv = task.make_vec_env(1, env_seed, max_episode_steps=horizon, terminate=name not in FALLING_PROBES)
         try:
             act = probe_policy(name, venv.action_space, make_rng("probe", task.name, seed, name))
             rollouts[name] = record_episodes(venv, act, 1, seed=env_seed, label=f"probe {name}")[0]

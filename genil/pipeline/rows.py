@@ -58,6 +58,8 @@ def tidy_rows(spec: RunSpec, key: str, code: str, demo_set: DemoSet, extrapolati
             "normalized_score": (returns.mean() - bad) / (good - bad) if good != bad else np.nan,
             "episode_length_mean": float(np.mean(record["lengths"])),
         }
+        if "ppo_reward_per_step" in record:  # PPO on a learned reward (genil.pipeline.rl.LATE_FRACTION)
+            values["ppo_reward_per_step"] = record["ppo_reward_per_step"]
         for metric, value in values.items():
             rows.append({**base, **stage_hardware(record), "trial": record["trial"], "stage": "policy",
                          "metric": metric, "value": float(value)})

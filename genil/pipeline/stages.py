@@ -109,6 +109,9 @@ def _policy_fault(data: Any, trial: int) -> str | None:
         return f"returns is {returns!r}, not a non-empty list of finite numbers"
     if not isinstance(lengths, list) or len(lengths) != len(returns) or not all(_integer(n) and n >= 1 for n in lengths):
         return f"lengths is {lengths!r}, not one positive integer per return"
+    level = data.get("ppo_reward_per_step", 0.0)
+    if not (_number(level) and math.isfinite(level)):
+        return f"ppo_reward_per_step is {level!r}, not a finite number"
     return _hardware_fault(data)
 
 

@@ -95,6 +95,19 @@ def _nesting_cells(units: pd.DataFrame) -> list[str]:
     return [f"{cell['demonstrators']} × {cell['seeds']}", fmt(cell["icc"]), fmt(cell["n_eff"], 1)]
 
 
+def _outcome_cells(mine: pd.DataFrame) -> list[str]:
+    """What the policies of one method on one task did: mean evaluation episode length, runs collapsed below the
+    bad demo (normalised score < 0, of all runs), and the median over runs of PPO's late reward per step."""
+    policy = mine[mine["stage"] == "policy"]
+    if policy.empty:
+        return [MISSING] * 3
+    scores = unit_means(policy[policy["metric"] == SCORE])["value"].to_numpy(np.float64)
+    level = unit_means(policy[policy["metric"] == "ppo_reward_per_step"])["value"].to_numpy(np.float64)
+    length = policy.loc[policy["metric"] == "episode_length_mean", "value"].mean()
+    return [fmt(float(length), 0), f"{int((scores < 0).sum())}/{len(scores)}",
+            fmt(float(np.median(level)), 3) if level.size else MISSING]
+
+
 def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, calibrated: pd.DataFrame,
                   preset: str, seed: int, unit: str) -> str:
     """One task's ranking (the normalised score with its CI, the calibrated score, the nesting, the
@@ -113,12 +126,13 @@ def _task_section(task: str, runs: pd.DataFrame, correlations: pd.DataFrame, cal
         entries.append((estimate, method, [fmt(estimate, 3), ci_text(low, high, unit=f"{unit}s"),
                                            fmt(_iqm(second.to_numpy(np.float64)), 3), fmt(_iqm(per_demonstrator), 3),
                                            *nested, join_sorted(mine["demonstrator"].astype(int)), fmt(mean_return),
-                                           *cells]))
+                                           *_outcome_cells(mine), *cells]))
     methods = [e for e in entries if e[1] not in CALIBRATION]
     ranked = sorted(methods, key=lambda e: (not np.isfinite(e[0]), -np.nan_to_num(e[0], nan=0.0)))
     rows = [[str(i + 1) if np.isfinite(e) else MISSING, f"`{m}`", *cells] for i, (e, m, cells) in enumerate(ranked)]
     header = ["rank", "method", SCORE_NAME[unit], "95% CI", "IQM calibrated", "IQM score (demonstrators)",
-              "demonstrators × seeds", "ICC", "effective n", "demonstrators", "mean return", "Spearman",
+              "demonstrators × seeds", "ICC", "effective n", "demonstrators", "mean return", "episode length",
+              "collapsed", "PPO reward per step", "Spearman",
               "Spearman of length alone", "Kendall", "partial Spearman (length)", "Spearman above good",
               "above good ranked above"]
     text = f"### {task}\n\n" + markdown_table(header, rows, "rl" + "r" * (len(header) - 2))
@@ -223,6 +237,12 @@ def write_leaderboard(results_dir: Path, preset: str, *, seed: int = 0, unit: st
         "The calibration rows are shown apart, never ranked or aggregated.",
         "- **IQM score (demonstrators)**: the interquartile mean over demonstrators of each demonstrator's mean "
         "score; for the `oracle` it says how far past the good demo a right reward takes this policy stage.",
+        "- **episode length**: mean evaluation episode length; **collapsed**: runs whose policy scores below the "
+        "bad demo (score < 0), of all runs; **PPO reward per step**: the median over runs of the mean reward per "
+        "env step PPO trained on in the last fifth of its training, in PPO's units (after scaling; "
+        f"{MISSING} for the true reward and BC). On a task that ends when the body falls (Hopper) a positive level "
+        "pays PPO for staying up and a negative one for falling; the pair loss fixes it only with "
+        "`snippets.termination = absorbing`.",
         "- **Spearman / Kendall**: learned vs true return on unseen trajectories, mean over runs; "
         "**partial Spearman (length)** controls for episode length. "
         f"{MISSING} for BC, which learns no reward.",

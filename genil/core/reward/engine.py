@@ -40,7 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from genil.core.ranking import RankedSet, SnippetPairs
+from genil.core.ranking import RankedSet
+from genil.core.snippets import SnippetPairs
 
 
 def trex_loss(returns: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

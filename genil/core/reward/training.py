@@ -23,11 +23,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from genil.core.ranking import RankedSet, SnippetPairs
+from genil.core.ranking import RankedSet
 from genil.core.reward.config import RewardConfig, RewardKind
 from genil.core.reward.engine import StepStats, accumulate_pair_gradients, pair_accuracy
 from genil.core.reward.model import RewardModel
 from genil.core.reward.nets import check_net_args, make_reward_net
+from genil.core.snippets import SnippetPairs
 from genil.infra.errors import ConfigError, DataError
 
 
