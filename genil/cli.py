@@ -70,22 +70,20 @@ def _summarise_results(results) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from genil.configuration.variants import variant_label
     from genil.pipeline.grid import expand, run_grid
 
     demo_seeds = None if args.demo_seed is None else [args.demo_seed]
     specs = expand([args.task], [args.method], [args.seed], args.preset, args.overrides,
-                   variant_label(args.overrides, args.variant, args.demos), demo_seeds, args.demos)
+                   args.variant, demo_seeds, args.demos)
     _summarise_results(run_grid(specs, _grid_options(args)))
     return 0
 
 
 def cmd_grid(args: argparse.Namespace) -> int:
-    from genil.configuration.variants import variant_label
     from genil.pipeline.grid import expand, run_grid, run_grid_distributed
 
     specs = expand(args.tasks, args.methods, args.seeds, args.preset, args.overrides,
-                   variant_label(args.overrides, args.variant, args.demos), args.demo_seeds, args.demos)
+                   args.variant, args.demo_seeds, args.demos)
     options = _grid_options(args)
     if args.storage and args.skip_recorded:
         raise GenilError("--skip-recorded is for a local grid; a study on --storage already skips its finished cells "
@@ -192,7 +190,8 @@ def _add_run(sub) -> None:
     run.add_argument("--demo-seed", type=DEMONSTRATOR_SEED, default=None,
                      help="demonstrator seed (default: seed mod demos.n_demonstrators)")
     add_stage(run, "extrapolation")
-    run.add_argument("--variant", default=None, help="label for the rows (default: 'default', or the overrides)")
+    run.add_argument("--variant", default=None, help="label for the rows (default: 'default', or the changes the "
+                     "method reads, as parsed: one label per configuration)")
     run.add_argument("--demos", default=None, metavar="NAME", help="learn from imported demo set NAME (see `demos import`)")
     _common(run)
     run.set_defaults(func=cmd_run)
@@ -217,7 +216,8 @@ def _add_grid(sub) -> None:
     grid.add_argument("--skip-recorded", action="store_true",
                       help="leave out the cells whose rows are already in --results-dir (to resume without the cache "
                            "that made them; their demo sets must be the recorded ones: see `demos restore`)")
-    grid.add_argument("--variant", default=None)
+    grid.add_argument("--variant", default=None, help="label for the rows (default: per method, 'default' or the "
+                      "changes it reads, as parsed)")
     grid.add_argument("--demos", default=None, metavar="NAME", help="learn from imported demo set NAME (see `demos import`)")
     _common(grid)
     grid.set_defaults(func=cmd_grid)

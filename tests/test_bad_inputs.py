@@ -143,7 +143,7 @@ def _run_stored_under_another_config(store: Path) -> None:
 
 def _variant_registered(store: Path) -> None:
     config = resolve_config("smoke", TASK, ["genetic.n_offspring=24"])
-    register_variant(store / "results", "mine", config)
+    register_variant(store / "results", "mine", config, ("genetic", "snippets", "reward", "demos", "policy"))
 
 
 def _trajectory(rewards: Sequence[float], checkpoint: int) -> Trajectory:

@@ -83,3 +83,45 @@ def test_counts_and_seeds_out_of_range_are_one_error_before_anything_runs(argv, 
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1, err
     assert not any(tmp_path.iterdir()), "nothing is written"
+
+
+@pytest.mark.parametrize(("overrides", "labels"), [
+    ([" genetic.n_offspring = 24 "], {"genil": "genetic.n_offspring=24", "trex": "default"}),
+    (["genetic.n_offspring=024"], {"genil": "genetic.n_offspring=24", "trex": "default"}),
+    (["genetic.n_offspring=12"], {"genil": "default", "trex": "default"}),  # the smoke preset's own value
+    (["reward.epochs=\u0663"], {"genil": "reward.epochs=3", "trex": "reward.epochs=3"}),  # an Arabic-Indic 3
+    (["reward.hidden_size=1_000", "reward.epochs=3"], {"genil": "reward.epochs=3,reward.hidden_size=1000",
+                                                        "trex": "reward.epochs=3,reward.hidden_size=1000"}),
+    (["drex.rollouts_per_level=3"], {"genil": "default", "trex": "default"}),
+])
+def test_every_spelling_of_one_configuration_gets_one_label(overrides, labels):
+    """Without --variant a cell's label is made from the parsed changes its method reads, so one config hash
+    has one label; a method's cells keep only the overrides of sections it reads."""
+    from genil.pipeline.grid import expand
+
+    specs = expand(["halfcheetah"], list(labels), [0], "smoke", overrides)
+    assert {s.method: s.variant for s in specs} == labels
+    trex = next(s for s in specs if s.method == "trex")
+    assert all(not o.strip().startswith(("genetic.", "drex.")) for o in trex.overrides)
+    keys = {s.method: s.config() for s in specs}
+    for spec in specs:  # the label is what the run's config changes, never a spelling of it
+        same = expand(["halfcheetah"], [spec.method], [0], "smoke", [o.replace(" ", "") for o in overrides])[0]
+        assert same.variant == spec.variant and same.config() == keys[spec.method]
+
+
+def test_the_cache_variable_is_refused_when_empty_and_its_tilde_expanded(monkeypatch, tmp_path, capsys):
+    from genil.cli import main
+    from genil.configuration.arguments import default_cache
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("GENIL_CACHE_DIR", "")
+    assert main(["demos", "--task", "halfcheetah", "restore", "--results-dir", str(tmp_path / "results")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: $GENIL_CACHE_DIR is set but empty; unset it (default ~/.cache/genil-bench) or set it to a "
+                   "directory"]
+    assert not list(tmp_path.iterdir()), "nothing cached into the current directory"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setenv("GENIL_CACHE_DIR", "~/x")
+    assert default_cache() == tmp_path / "home" / "x"
+    monkeypatch.delenv("GENIL_CACHE_DIR")
+    assert default_cache() == tmp_path / "home" / ".cache" / "genil-bench"

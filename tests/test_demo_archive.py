@@ -10,6 +10,7 @@ import pytest
 
 from genil.cli import main
 from genil.configuration.config import preset
+from genil.core.data import DemoSet
 from genil.core.tasks import get_task
 from genil.infra.store import file_sha256
 from genil.pipeline.demos import demos_dir, demos_key
@@ -90,6 +91,59 @@ def test_archiving_a_demonstrator_that_is_not_cached_names_the_command(tmp_path,
                         "--results-dir", str(tmp_path / "results"), "--cache-dir", str(tmp_path / "empty"))
     assert code == 2 and "python -m genil demos --task halfcheetah --demo-seeds 4" in err
     assert not (tmp_path / "results").exists()
+
+
+def _archived(tmp_path: Path, capsys) -> Path:
+    results = tmp_path / "results"
+    assert _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                "--results-dir", str(results), "--cache-dir", str(_cache_with(tmp_path, "cache")))[0] == 0
+    return results
+
+
+def test_archive_records_the_demonstrator_rows_a_restore_checks_and_refuses_another_set(tmp_path, capsys):
+    from genil.pipeline import demonstrators
+
+    results = _archived(tmp_path, capsys)
+    rows = demonstrators.load(results, "smoke")
+    archived = DemoSet.load(FIXTURE)
+    assert set(rows["demos_key"]) == {KEY} and len(rows) == 2 + len(archived.unseen), "its demos and unseen set"
+    assert demonstrators.matches_rows(rows, archived)
+    code, _, err = _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                        "--results-dir", str(results), "--cache-dir",
+                        str(_cache_with(tmp_path, "retrained", _other_demo_set(tmp_path))))
+    assert code == 2 and "holds another demo set" in err
+
+
+@pytest.mark.parametrize("damage", ["tampered", "no rows", "unknown task folder"])
+def test_restore_checks_every_archived_set_before_it_writes_any(damage, tmp_path, capsys):
+    """A set whose trajectories are not those of its demonstrator rows (good-demo rewards changed, key kept), one
+    with no rows to check against, or a folder that names no task: one error line, exit 2, nothing cached."""
+    results = _archived(tmp_path, capsys)
+    archived = results / "smoke" / "demo_sets" / "halfcheetah" / f"{KEY}.npz"
+    if damage == "tampered":
+        shutil.copy(_other_demo_set(tmp_path), archived)
+        expected = "is not the demo set its demonstrator rows recorded"
+    elif damage == "no rows":
+        for view in results.glob("smoke/demonstrators.*"):  # the table and its views: rows never recorded
+            view.unlink()
+        expected = "has no demonstrator rows"
+    else:
+        (results / "smoke" / "demo_sets" / "walker2d").mkdir()
+        shutil.copy(archived, results / "smoke" / "demo_sets" / "walker2d" / f"{KEY}.npz")
+        expected = "demo_sets/walker2d is not the folder of a task (unknown task 'walker2d'"
+    fresh = tmp_path / "fresh"
+    code, out, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                          "--cache-dir", str(fresh))
+    assert code == 2 and expected in err and len(err.strip().splitlines()) == 1, err
+    assert not fresh.exists() or not list(fresh.rglob("*.npz")), "nothing restored"
+
+
+@pytest.mark.parametrize("where", ["missing folder", "other preset"])
+def test_restore_from_where_nothing_is_archived_is_an_error(where, tmp_path, capsys):
+    results = _archived(tmp_path, capsys) if where == "other preset" else tmp_path / "nowhere"
+    code, _, err = _cli(capsys, "demos", "restore", "--preset", "small", "--results-dir", str(results),
+                        "--cache-dir", str(tmp_path / "fresh"))
+    assert code == 2 and "small/demo_sets does not exist: no demo sets are archived for preset small" in err
 
 
 SPECS = dict(tasks=["halfcheetah"], methods=["genil", "trex", "drex", "bc"], seeds=[0, 1], preset="smoke")

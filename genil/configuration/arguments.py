@@ -73,8 +73,19 @@ def whole_number(kind: str, low: int, high: int = 2**63 - 1) -> Callable[[str], 
 DEMONSTRATOR_SEED = whole_number("a demonstrator seed", 0)
 
 
+CACHE_VARIABLE = "GENIL_CACHE_DIR"
+
+
 def default_cache() -> Path:
-    return Path(os.environ.get("GENIL_CACHE_DIR", Path.home() / ".cache" / "genil-bench"))
+    """``$GENIL_CACHE_DIR`` (a leading ``~`` expanded), else ``~/.cache/genil-bench``; refused when set but empty
+    (it would cache into the current directory)."""
+    value = os.environ.get(CACHE_VARIABLE)
+    if value is None:
+        return Path.home() / ".cache" / "genil-bench"
+    if not value.strip():
+        raise UsageError(f"${CACHE_VARIABLE} is set but empty; unset it (default ~/.cache/genil-bench) or set it "
+                         "to a directory")
+    return Path(value).expanduser()
 
 
 def _listing(names: Sequence[str], help: str) -> str:

@@ -2,11 +2,17 @@
 
 The tidy tables' ``variant`` column labels rows of a changed configuration
 (``default``: the preset's own). A label's configuration is its *changes*:
-the config fields whose value differs from the preset's, flattened to
-``section.field`` (per task, since presets differ by domain). ``default``
-must have none; any other label's changes are recorded in
-``<results>/<preset>/variants.json`` on its first run, and a later run that
-gives the same label another configuration is refused before any compute.
+the fields of the sections the run reads (its method's, ``demos`` and
+``policy``: what its cache key hashes) whose value differs from the preset's,
+flattened to ``section.field`` (per task, since presets differ by domain).
+Without ``--variant`` the label is made from those changes, as parsed
+values, so every spelling of one configuration gets one label
+(``genetic.n_offspring=12`` for `` genetic.n_offspring = 12 `` or ``=012``;
+nothing for a change the method does not read, or a value equal to the
+preset's). ``default`` must have no changes; any other label's changes are
+recorded in ``<results>/<preset>/variants.json`` on its first run, and a
+later run that gives the same label another configuration is refused before
+any compute.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ from genil.infra.errors import ConfigError, DataError
 from genil.infra.store import locked, write_json
 
 VARIANTS_FILE = "variants.json"
+RUN_SECTIONS = ("demos", "policy")
+"""The sections every run reads besides its method's own."""
 
 
 def variant_label(overrides: Sequence[str], given: str | None = None, demos: str | None = None) -> str:
@@ -39,10 +47,27 @@ def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def changes(config: ExperimentConfig) -> dict[str, Any]:
-    """``section.field -> value`` of every field that differs from the preset's own config (JSON values)."""
+def changes(config: ExperimentConfig, sections: Sequence[str]) -> dict[str, Any]:
+    """``section.field -> value`` (JSON values) of every field of ``sections`` that differs from the preset's own
+    config; ``sections``: a method's plus :data:`RUN_SECTIONS`."""
     mine, base = _flat(to_dict(config)), _flat(to_dict(preset(config.preset, config.task)))
-    return {name: value for name, value in sorted(mine.items()) if base.get(name) != value}
+    return {name: value for name, value in sorted(mine.items())
+            if name.split(".", 1)[0] in sections and base.get(name) != value}
+
+
+def _canonical(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list):
+        return ",".join(_canonical(v) for v in value)
+    return "none" if value is None else str(value)
+
+
+def changes_label(config: ExperimentConfig, sections: Sequence[str], demos: str | None = None) -> str:
+    """The label a run without ``--variant`` gets: its :func:`changes`, sorted and comma-joined as
+    ``section.field=value`` (values as parsed), plus ``demos=NAME`` for an imported demo set, else ``default``."""
+    labels = [f"{name}={_canonical(value)}" for name, value in changes(config, sections).items()]
+    return ",".join(labels + ([f"demos={demos}"] if demos else [])) or "default"
 
 
 def _describe(change: dict[str, Any]) -> str:
@@ -65,9 +90,10 @@ def _read(path: Path) -> dict:
         raise DataError(f"variant registry {path} cannot be read ({error}); restore it from version control") from None
 
 
-def check_variant(results_dir: Path, variant: str, config: ExperimentConfig) -> dict[str, Any]:
-    """Raise :class:`ConfigError` unless ``variant`` may label ``config``; returns its changes."""
-    change = changes(config)
+def check_variant(results_dir: Path, variant: str, config: ExperimentConfig, sections: Sequence[str]) -> dict[str, Any]:
+    """Raise :class:`ConfigError` unless ``variant`` may label ``config`` of a run reading ``sections``; returns
+    its changes."""
+    change = changes(config, sections)
     if variant == "default":
         if change:
             raise ConfigError(
@@ -85,14 +111,14 @@ def check_variant(results_dir: Path, variant: str, config: ExperimentConfig) -> 
     return change
 
 
-def register_variant(results_dir: Path, variant: str, config: ExperimentConfig) -> None:
+def register_variant(results_dir: Path, variant: str, config: ExperimentConfig, sections: Sequence[str]) -> None:
     """Record ``variant``'s configuration (checked again under the registry's lock)."""
     if variant == "default":
-        check_variant(results_dir, variant, config)
+        check_variant(results_dir, variant, config, sections)
         return
     path = registry_path(results_dir, config.preset)
     with locked(path):
-        change = check_variant(results_dir, variant, config)
+        change = check_variant(results_dir, variant, config, sections)
         data = _read(path)
         if data.get(config.task, {}).get(variant) != change:
             data.setdefault(config.task, {})[variant] = change

@@ -15,6 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pandas as pd
 
 from genil.configuration.arguments import DEFAULT_RESULTS
@@ -38,18 +39,33 @@ def room_ratio(best_unseen: float, good: float) -> float:
     return best_unseen / good if good > 0 else float("nan")
 
 
+TRAJECTORY = ["role", "checkpoint", "episode"]
+"""What names one trajectory of a demonstrator's rows."""
+
+
+def _trajectories(demo_set: DemoSet) -> list[dict]:
+    roles = [("bad", demo_set.bad), ("good", demo_set.good)] + [("unseen", i) for i in demo_set.unseen]
+    return [{"role": role, "checkpoint": demo_set.trajectories[i].checkpoint, "episode": demo_set.trajectories[i].episode,
+             "length": len(demo_set.trajectories[i]), "true_return": demo_set.trajectories[i].episode_return}
+            for role, i in roles]
+
+
 def demonstrator_rows(preset: str, demo_set: DemoSet, config: DemoConfig, demonstrator: int, key: str,
                       version: str) -> pd.DataFrame:
     """One row per trajectory of ``demo_set`` (its demos and unseen set), in the tidy schema above."""
-    roles = [("bad", demo_set.bad), ("good", demo_set.good)] + [("unseen", i) for i in demo_set.unseen]
     base = {"preset": preset, "task": demo_set.task, "demonstrator": demonstrator, "demos_key": key,
             "min_room_above_good": config.min_room_above_good, "code_version": version}
-    rows = []
-    for role, index in roles:
-        t = demo_set.trajectories[index]
-        rows.append({**base, "role": role, "checkpoint": t.checkpoint, "episode": t.episode,
-                     "fraction": t.checkpoint / config.updates, "length": len(t), "true_return": t.episode_return})
+    rows = [{**base, **t, "fraction": t["checkpoint"] / config.updates} for t in _trajectories(demo_set)]
     return pd.DataFrame(rows, columns=list(DEMONSTRATOR_COLUMNS))
+
+
+def matches_rows(recorded: pd.DataFrame, demo_set: DemoSet) -> bool:
+    """Whether ``demo_set`` holds exactly the trajectories of one demonstrator's ``recorded`` rows: the same
+    (role, checkpoint, episode), each of the recorded length and true return (to 1e-9)."""
+    now = pd.DataFrame(_trajectories(demo_set))
+    both = recorded.merge(now, on=TRAJECTORY, how="outer", suffixes=("_recorded", "_now"))
+    return (len(both) == len(now) == len(recorded) and (both["length_recorded"] == both["length_now"]).all()
+            and np.allclose(both["true_return_recorded"], both["true_return_now"], rtol=1e-9, atol=1e-9))
 
 
 def record(results_dir: Path, preset: str, rows: pd.DataFrame) -> pd.DataFrame:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from genil.configuration.config import ExperimentConfig
 from genil.configuration.registry import get_method
+from genil.configuration.variants import RUN_SECTIONS, changes_label
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
@@ -65,10 +66,13 @@ def check_unique(flag: str, values: Sequence) -> None:
 
 
 def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
-           overrides: Sequence[str] = (), variant: str = "default",
+           overrides: Sequence[str] = (), variant: str | None = None,
            demo_seeds: Sequence[int] | None = None, demos: str | None = None) -> list[RunSpec]:
     """Every (task, method, demonstrator, seed) cell, validated before anything runs.
 
+    ``variant``: the rows' label; None labels each method's cells by the changes it reads
+    (:func:`genil.configuration.variants.changes_label`). A method's cells keep only the overrides of the
+    sections it reads, so its parameters rows never list a field its run ignored.
     Without ``demo_seeds`` seed ``s`` learns from demonstrator ``s mod
     demos.n_demonstrators``; with them, every demonstrator is crossed with
     every seed. ``demos`` names an imported demo set, which is demonstrator 0.
@@ -91,7 +95,10 @@ def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], p
         config = RunSpec(task, methods[0], seeds[0], preset, tuple(overrides)).config()
         units = ([(d, s) for d in demo_seeds for s in seeds] if demo_seeds is not None
                  else [(0 if demos else s % config.demos.n_demonstrators, s) for s in seeds])
-        specs += [RunSpec(task, m, s, preset, tuple(overrides), variant, d, demos)
+        reads = {m: (*get_method(m).sections, *RUN_SECTIONS) for m in methods}
+        labels = {m: variant or changes_label(config, reads[m], demos) for m in methods}
+        own = {m: tuple(o for o in overrides if o.split("=", 1)[0].strip().split(".", 1)[0] in reads[m]) for m in methods}
+        specs += [RunSpec(task, m, s, preset, own[m], labels[m], d, demos)
                   for m, (d, s) in itertools.product(methods, units)]
     return specs
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 
 from genil.infra.errors import DataError
@@ -27,8 +26,6 @@ from genil.pipeline import demonstrators
 from genil.pipeline.demos import demos_key
 from genil.pipeline.rows import run_identity
 from genil.pipeline.run_spec import RunContext
-
-TRAJECTORY = ["role", "checkpoint", "episode"]
 
 
 def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> list[bool]:
@@ -62,10 +59,7 @@ def check_demo_sets_match(runs: Sequence[RunContext], demo_sets: Sequence, resul
                 f"--skip-recorded: {where} has no rows for {run.spec.task} demonstrator {run.spec.demonstrator} "
                 f"(demos key {key}) to check its demo set against; record them with `python -m genil demos --task "
                 f"{run.spec.task} --demo-seeds {run.spec.demonstrator} --preset {run.spec.preset} --results-dir {results_dir}`")
-        now = demonstrators.demonstrator_rows(run.spec.preset, demo_set, run.config.demos, run.spec.demonstrator, key, "")
-        both = recorded.merge(now, on=TRAJECTORY, how="outer", suffixes=("_recorded", "_now"))
-        if len(both) != len(now) or not np.allclose(both["true_return_recorded"], both["true_return_now"],
-                                                    rtol=1e-9, atol=1e-9):
+        if not demonstrators.matches_rows(recorded, demo_set):
             raise DataError(
                 f"--skip-recorded: the cached demo set of {run.spec.task} demonstrator {run.spec.demonstrator} is not the "
                 f"one recorded in {where} (a demonstrator trained again, perhaps on another CPU, is another "

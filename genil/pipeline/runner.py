@@ -17,7 +17,7 @@ import pandas as pd
 
 from genil.configuration.arguments import STAGES
 from genil.configuration.config import to_dict
-from genil.configuration.variants import check_variant, register_variant
+from genil.configuration.variants import RUN_SECTIONS, check_variant, register_variant
 from genil.core.data import DemoSet
 from genil.infra.devices import selected_device
 from genil.infra.errors import GenilError, unknown_name
@@ -72,7 +72,7 @@ def check_storable(run: RunContext, results_dir: Path) -> None:
     """Refuse a run whose variant label names another configuration, or whose tables are unreadable
     or hold this run under another config hash."""
     spec = run.spec
-    check_variant(results_dir, spec.variant, run.config)
+    check_variant(results_dir, spec.variant, run.config, (*run.method.sections, *RUN_SECTIONS))
     check_results(results_dir, spec.preset, run_identity(spec, run.key))
 
 
@@ -132,7 +132,7 @@ def execute(
 
     rows = tidy_rows(spec, key, code_version(), demo_set, extrapolation, policies, config.policy.max_episode_steps)
     points = point_rows(spec, key, extrapolation)
-    register_variant(results_dir, spec.variant, config)
+    register_variant(results_dir, spec.variant, config, (*run.method.sections, *RUN_SECTIONS))
     if not rows.empty:
         upsert(table_path(results_dir, spec.preset), rows, RUN_KEY, RUN_COLUMNS)
     if not points.empty:
