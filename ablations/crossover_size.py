@@ -132,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             mean_model_std=("model_std", "mean"),
         )
         print(table.to_string(float_format="%.2f"))
-        print(f"Figure 4: python -m paper_figures figure4 --preset {args.preset} --results-dir {args.results_dir}")
+        print(f"Figure 4: python -m paper_figures figure4 --preset {args.preset} --results-dir {shlex.quote(str(args.results_dir))}")
         return 0
 
     return guarded(run)

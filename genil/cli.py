@@ -15,6 +15,7 @@ from pathlib import Path
 from genil.configuration.arguments import (
     DEFAULT_RESULTS,
     DEMONSTRATOR_SEED,
+    RUN_SEED,
     Parser,
     add_device,
     add_methods,
@@ -96,15 +97,9 @@ def cmd_grid(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_bootstrap_seed(seed: int) -> None:
-    if seed < 0:
-        raise GenilError(f"--bootstrap-seed must be an integer >= 0, got {seed}")
-
-
 def cmd_leaderboard(args: argparse.Namespace) -> int:
     from genil.views.leaderboard import write_leaderboard
 
-    _check_bootstrap_seed(args.bootstrap_seed)
     print(write_leaderboard(args.results_dir, args.preset, seed=args.bootstrap_seed, unit=args.unit or "demonstrator"))
     return 0
 
@@ -112,7 +107,6 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     from genil.views.reports import write_comparison
 
-    _check_bootstrap_seed(args.bootstrap_seed)
     if args.plan is not None:
         from genil.views.analysis_plan import default_plan_path, load_plan, write_plan_report
 
@@ -164,6 +158,8 @@ def cmd_db(args: argparse.Namespace) -> int:
         print(f"stopped the PostgreSQL server in {directory}" if stopped else f"no PostgreSQL server runs in {directory}",
               file=sys.stderr)
         return 0
+    if args.database is not None:
+        db.check_database_name(args.database)  # before a server starts that the error would leave running
     url = db.url(db.start(directory))
     if args.database:
         url = db.create_database(url, args.database)
@@ -177,8 +173,8 @@ def _compared(parser: argparse.ArgumentParser, *, required: bool, metric: str | 
     """``--a``, ``--b`` and ``--metric`` (default: normalized_score): the two methods compared and on what.
 
     Free names (not the registry's): the table says which methods it has, and the error lists them."""
-    parser.add_argument("--a", required=required, default=None)
-    parser.add_argument("--b", required=required, default=None)
+    parser.add_argument("--a", required=required, default=None, help="the method whose advantage is estimated (a - b)")
+    parser.add_argument("--b", required=required, default=None, help="the method it is compared with")
     parser.add_argument("--metric", default=metric, help="the metric compared (default: normalized_score)")
 
 
@@ -186,7 +182,7 @@ def _add_run(sub) -> None:
     run = sub.add_parser("run", help="one (task, method, seed) run")
     add_tasks(run, "--task", required=True)
     add_methods(run, "--method", required=True)
-    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--seed", type=RUN_SEED, default=0, help="run seed: fitting, PPO and evaluation (default: 0)")
     run.add_argument("--demo-seed", type=DEMONSTRATOR_SEED, default=None,
                      help="demonstrator seed (default: seed mod demos.n_demonstrators)")
     add_stage(run, "extrapolation")
@@ -201,7 +197,7 @@ def _add_grid(sub) -> None:
     grid = sub.add_parser("grid", help="every (task, method, seed) combination")
     add_tasks(grid, required=True)
     add_methods(grid, default=method_names(), help="(default: every registered method but the calibration rows)")
-    grid.add_argument("--seeds", nargs="+", type=int, default=[0])
+    grid.add_argument("--seeds", nargs="+", type=RUN_SEED, default=[0], help="run seeds (default: 0)")
     grid.add_argument("--demo-seeds", nargs="+", type=DEMONSTRATOR_SEED, default=None,
                       help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
                            "s mod demos.n_demonstrators)")
@@ -225,7 +221,7 @@ def _add_grid(sub) -> None:
 
 def _add_leaderboard(sub) -> None:
     board = sub.add_parser("leaderboard", help="regenerate results/<preset>/LEADERBOARD.md from that preset's tidy tables")
-    board.add_argument("--bootstrap-seed", type=int, default=0)
+    board.add_argument("--bootstrap-seed", type=RUN_SEED, default=0, help="seeds the bootstraps of --unit run (default: 0)")
     _unit(board)
     _view(board)
     board.set_defaults(func=cmd_leaderboard)
@@ -234,7 +230,7 @@ def _add_leaderboard(sub) -> None:
 def _add_compare(sub) -> None:
     compare = sub.add_parser("compare", help="statistical comparison of two methods (exploratory), or --plan")
     _compared(compare, required=False, metric=None)
-    compare.add_argument("--bootstrap-seed", type=int, default=0, help="seeds the bootstraps of --unit run")
+    compare.add_argument("--bootstrap-seed", type=RUN_SEED, default=0, help="seeds the bootstraps of --unit run (default: 0)")
     compare.add_argument("--plan", nargs="?", const="", default=None, type=lambda text: Path(text) if text else "",
                          metavar="PATH", help="run the pre-specified analysis in PATH (default: "
                                               "<results-dir>/<preset>/analysis.toml) and write its one report")
@@ -256,7 +252,7 @@ def _add_plan(sub) -> None:
 
 def _add_db(sub) -> None:
     database = sub.add_parser("db", help="a local PostgreSQL server (pgserver) to try many workers on one machine")
-    database.add_argument("action", choices=("start", "stop"))
+    database.add_argument("action", choices=("start", "stop"), help="start the server (printing its URL) or stop it")
     database.add_argument("--dir", type=Path, default=None,
                           help="data directory (default: $GENIL_CACHE_DIR/postgres or ~/.cache/genil-bench/postgres)")
     database.add_argument("--database", default=None, help="create this database if missing and print its URL")

@@ -125,3 +125,23 @@ def test_the_cache_variable_is_refused_when_empty_and_its_tilde_expanded(monkeyp
     assert default_cache() == tmp_path / "home" / "x"
     monkeypatch.delenv("GENIL_CACHE_DIR")
     assert default_cache() == tmp_path / "home" / ".cache" / "genil-bench"
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["--database", "x;drop"], "database name 'x;drop': use ASCII letters, digits and _"),
+    (["--database", "ünï"], "database name 'ünï': use ASCII letters"),
+    (["--dir", "{file}"], "is a file, not a data directory"),
+])
+def test_db_start_refuses_a_bad_name_or_dir_before_any_server_starts(argv, expected, tmp_path, capsys, monkeypatch):
+    """No PostgreSQL is started (pgserver's get_server is never reached) and the error is one line."""
+    from genil.cli import main
+    from genil.infra import db
+
+    started = []
+    monkeypatch.setattr(db, "_pgserver", lambda: started.append(1) or pytest.fail("a server was started"))
+    file = tmp_path / "a-file"
+    file.write_text("x")
+    argv = [a.replace("{file}", str(file)) for a in argv]
+    assert main(["db", "start", *(argv if "--dir" in argv else ["--dir", str(tmp_path / "pg"), *argv])]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and err.count("\n") == 1 and not started

@@ -102,6 +102,13 @@ def _nan_observation(folder: Path) -> None:
     _rewrite(folder, "ck8_ep0.npz", observations=observations)
 
 
+def _huge_observation(folder: Path) -> None:
+    with np.load(folder / "ck8_ep0.npz") as archive:
+        observations = archive["observations"].astype(np.float64)
+    observations[7, 0] = 1e300  # finite, but no float32
+    _rewrite(folder, "ck8_ep0.npz", observations=observations)
+
+
 def _short_actions(folder: Path) -> None:
     with np.load(folder / "ck36_ep0.npz") as archive:
         _rewrite(folder, "ck36_ep0.npz", actions=archive["actions"][:-1])
@@ -132,6 +139,8 @@ MALFORMED = {
     "missing manifest": (lambda f: (f / "manifest.json").unlink(), "halfcheetah", "has no manifest.json"),
     "mismatched shapes": (_short_actions, "halfcheetah", "has 1000 observations, 999 actions and 1000 rewards"),
     "NaN observation": (_nan_observation, "halfcheetah", "ck8_ep0.npz has a NaN or infinite observation at step 5"),
+    "observation beyond float32": (lambda f: _huge_observation(f), "halfcheetah",
+                                   "ck8_ep0.npz has an observation at step 7 beyond float32's range"),
     "wrong task": (lambda f: None, "hopper", "says its episodes are of task 'halfcheetah', not 'hopper'"),
     "wrong task, no task in the manifest": (_drop_task, "hopper",
                                             "has observations of shape (17,), but task 'hopper' (Hopper-v5) produces (11,)"),
@@ -261,3 +270,16 @@ def test_run_and_grid_learn_from_the_imported_set(tmp_path, capsys, fixture_set)
     assert main(["run", "--task", "halfcheetah", "--method", "genil", "--demos", "mine", "--variant", "mine-2",
                  *common]) == 0
     assert len(list((cache / "runs" / "smoke" / "halfcheetah" / "genil").iterdir())) == 2
+
+
+def test_an_episode_too_large_to_unpack_is_refused_before_it_is_read(tmp_path, capsys, fixture_set, monkeypatch):
+    """The unpacked size is read from the .npz's directory, so an episode of many GB is refused without
+    allocating it (here the limit is lowered below the fixture's episodes)."""
+    from genil.pipeline import imports
+
+    monkeypatch.setattr(imports, "MAX_EPISODE_BYTES", 10_000)
+    cache = tmp_path / "cache"
+    code, out, err = import_cli(capsys, "halfcheetah", write_folder(tmp_path / "big", fixture_set, 3), "mine", cache)
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "MiB, more than one episode may hold (0.0 MiB); split it into episodes, one per file" in err
+    assert not (cache / "imported").exists()

@@ -71,6 +71,8 @@ def whole_number(kind: str, low: int, high: int = 2**63 - 1) -> Callable[[str], 
 
 #: A demonstrator seed as the commands take it (``run --demo-seed`` refuses a negative one the same way).
 DEMONSTRATOR_SEED = whole_number("a demonstrator seed", 0)
+#: A run seed: an integer the tables' int64 columns hold.
+RUN_SEED = whole_number("a seed", 0)
 
 
 CACHE_VARIABLE = "GENIL_CACHE_DIR"

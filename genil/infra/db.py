@@ -10,6 +10,7 @@ workers on several machines use a real PostgreSQL server instead.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -43,14 +44,17 @@ def start(directory: Path, *, cleanup_mode: str | None = None):
     ``cleanup_mode=None`` leaves it running after this process exits; ``"delete"`` stops it and
     deletes ``directory`` when the process exits (tests).
     """
-    pgserver = _pgserver()
     directory = Path(directory).expanduser().resolve()
+    if directory.exists() and not directory.is_dir():
+        raise GenilError(f"--dir {directory} is a file, not a data directory; pass a directory (created if missing)")
+    pgserver = _pgserver()
     try:
         directory.parent.mkdir(parents=True, exist_ok=True)
         return pgserver.get_server(directory, cleanup_mode=cleanup_mode)
     except Exception as error:  # noqa: BLE001 - initdb / pg_ctl failures arrive as several types
         log = directory / "log"
-        tail = log.read_text()[-500:].strip() if log.is_file() else ""
+        lines = log.read_text(errors="replace").strip().splitlines() if log.is_file() else []
+        tail = lines[-1].strip()[:300] if lines else ""
         raise GenilError(f"cannot start PostgreSQL in {directory} ({type(error).__name__}: {error})"
                          + (f"; its log ends: {tail}" if tail else "")
                          + "; check that the directory is writable, or pass another --dir") from None
@@ -66,12 +70,18 @@ def stop(directory: Path) -> bool:
     return True
 
 
+def check_database_name(name: str) -> None:
+    """Refuse a database name that is not an ASCII identifier (checked before any server starts)."""
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,62}", name):
+        raise GenilError(f"database name {name!r}: use ASCII letters, digits and _ (starting with a letter, at most 63), "
+                         "e.g. genil_sweeps")
+
+
 def create_database(server_url: str, name: str) -> str:
     """Create database ``name`` (if missing) on the server at ``server_url``; returns its URL."""
     import sqlalchemy
 
-    if not name.replace("_", "").isalnum() or not name[:1].isalpha():
-        raise GenilError(f"database name {name!r}: use letters, digits and _ (starting with a letter), e.g. genil_sweeps")
+    check_database_name(name)
     engine = sqlalchemy.create_engine(server_url, isolation_level="AUTOCOMMIT")
     try:
         with engine.connect() as connection:

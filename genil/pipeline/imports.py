@@ -127,6 +127,11 @@ def make_trajectory(observations: Any, actions: Any, rewards: Any, label: str, *
     if np.issubdtype(actions.dtype, np.floating) and not np.isfinite(actions).all():
         raise DataError(f"{label} has a NaN or infinite action; re-record it or drop the trajectory")
     if np.issubdtype(observations.dtype, np.floating):
+        too_large = np.isfinite(observations) & (np.abs(observations) > np.finfo(np.float32).max)
+        if too_large.any():
+            step = int(np.argwhere(too_large.reshape(len(observations), -1))[0, 0])
+            raise DataError(f"{label} has an observation at step {step} beyond float32's range (|x| > 3.4e38), which "
+                            "the demo format stores; rescale the observations or drop the trajectory")
         observations = observations.astype(np.float32)
     return Trajectory(observations=observations, actions=actions, rewards=rewards.astype(np.float64), label=label, **info)
 
@@ -221,6 +226,10 @@ def _entries(folder: Path, task: Task) -> list[dict]:
     return manifest["episodes"]
 
 
+MAX_EPISODE_BYTES = 2 * 2**30
+"""The most one imported episode's arrays may unpack to (an Atari episode of 10,000 frame stacks is ~0.3 GiB)."""
+
+
 def read_npz_folder(folder: Path, task: Task) -> tuple[Labelled, dict]:
     """The folder's episodes with their manifest roles (see the module docstring for the format)."""
     if not folder.is_dir():
@@ -233,9 +242,15 @@ def read_npz_folder(folder: Path, task: Task) -> tuple[Labelled, dict]:
             with np.load(path, allow_pickle=False) as archive:
                 if missing := [key for key in ("observations", "actions", "rewards") if key not in archive.files]:
                     raise DataError(f"{path} has no {missing}; each episode file needs observations, actions and rewards")
+                unpacked = sum(archive.zip.getinfo(f"{key}.npy").file_size for key in ("observations", "actions", "rewards"))
+                if unpacked > MAX_EPISODE_BYTES:
+                    raise DataError(f"{path} unpacks to {unpacked / 2**20:,.1f} MiB, more than one episode may hold "
+                                    f"({MAX_EPISODE_BYTES / 2**20:,.1f} MiB); split it into episodes, one per file")
                 arrays = {key: archive[key] for key in ("observations", "actions", "rewards")}
         except DataError:
             raise
+        except MemoryError:
+            raise DataError(f"{path} does not fit in this machine's memory; split it into smaller episodes") from None
         except (zipfile.BadZipFile, EOFError, OSError, ValueError) as error:
             raise DataError(f"{path} cannot be read as an .npz ({type(error).__name__}: {error}); "
                             "write it with numpy.savez(observations=..., actions=..., rewards=...)") from None

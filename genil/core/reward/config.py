@@ -65,13 +65,13 @@ class RewardConfig:
     ``"auto"`` does not promise (it depends on the machine).
     """
 
-    hidden_size: int = bounded(256, ge=1)
-    n_hidden_layers: int = bounded(3, ge=1)
+    hidden_size: int = bounded(256, ge=1, le=65536, why="(wider nets do not fit one machine's memory)")
+    n_hidden_layers: int = bounded(3, ge=1, le=256)
     learning_rate: float = bounded(2e-3, gt=0)
     weight_decay: float = bounded(0.0, ge=0)
     epochs: int = bounded(3, ge=1)
     batch_pairs: int = bounded(256, ge=1)
-    ensemble_size: int = bounded(1, ge=1)
+    ensemble_size: int = bounded(1, ge=1, le=1024)
     heldout_fraction: float = bounded(0.1, ge=0, lt=1)
     max_states_per_batch: int | None = bounded(None, ge=1, why="(None: the per-net default)")
     precision: str = bounded("float32", choices=PRECISIONS)
