@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -235,3 +237,66 @@ def test_plan_command_prints_a_row_per_task(nested_results, capsys, markdown_tab
     rows = markdown_tables(out)[0]
     assert [r[0] for r in rows[1:]] == ["`halfcheetah`", "`hopper`"] and "alpha / m = 0.05 / 2 = 0.025" in out
     assert main([*argv, "--power", "2"]) == 2
+
+
+def test_a_plan_tests_the_good_demo_one_sample_and_a_variant_paired(tmp_path):
+    """``against = "good_demo"`` is the method's demonstrator means against 1 (normalised score) or the good demo's
+    recorded true return; ``variant = ...`` pairs the method's default rows with its own rows of that variant.
+    Both are scipy's paired t over demonstrators."""
+    from genil.infra.results import read_table
+
+    rng = np.random.default_rng(5)
+    good_return = {d: 1000.0 + 100 * d for d in range(DEMONSTRATORS)}
+    rows, demos = [], []
+    for d in range(DEMONSTRATORS):
+        demos += [{"preset": "small", "task": "hopper", "demonstrator": d, "demos_key": f"k{d}", "role": role,
+                   "checkpoint": c, "episode": 0, "fraction": c / 240, "length": 1000, "true_return": value,
+                   "min_room_above_good": 1.3, "code_version": "synthetic"}
+                  for role, c, value in (("bad", 20, 100.0), ("good", 60, good_return[d]))]
+        for variant, lift in (("default", 0.4), ("genetic.crossover_step=1", 0.0)):
+            for seed in range(SEEDS):
+                score = 1.0 + lift + 0.3 * rng.normal()
+                run = {"preset": "small", "task": "hopper", "method": "genil", "variant": variant, "demonstrator": d,
+                       "seed": seed, "config_hash": f"{variant}{d}{seed}", "code_version": "synthetic",
+                       "trial": 0, "stage": "policy"}
+                rows += [{**run, "metric": "normalized_score", "value": score},
+                         {**run, "metric": "return_mean", "value": score * good_return[d]}]
+    results = tmp_path / "results"
+    upsert(table_path(results, "small"), pd.DataFrame(rows, columns=list(RUN_COLUMNS)), RUN_KEY, RUN_COLUMNS)
+    pd.DataFrame(demos).to_parquet(table_path(results, "small", "demonstrators.parquet"))
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN.format(demonstrators="0-5", family="tasks")
+                    .replace('tasks = ["halfcheetah", "hopper"]', 'tasks = ["hopper"]')
+                    .replace('metrics = ["spearman", "normalized_score"]\n\n', 'metrics = ["normalized_score", "return_mean"]\n\n')
+                    .replace('against = "trex"\nmetrics = ["spearman", "normalized_score"]',
+                             'against = "good_demo"\nmetrics = ["normalized_score", "return_mean"]\n\n[[comparisons]]\n'
+                             'against = "genil"\nvariant = "genetic.crossover_step=1"\nmetrics = ["normalized_score"]'))
+    plan = load_plan(path)
+    assert [c.arm for c in plan.comparisons] == ["good_demo", "genil[genetic.crossover_step=1]"]
+    text = write_plan_report(plan, results)
+    frame = pd.read_csv(results / "small" / "analysis_test.csv").set_index(["method_b", "metric"])
+    runs = read_table(table_path(results, "small"))
+    means = runs.pivot_table(index="demonstrator", columns=["variant", "metric"], values="value", aggfunc="mean")
+    default = means["default"]
+    expected = {("good_demo", "normalized_score"): (default["normalized_score"], np.ones(DEMONSTRATORS)),
+                ("good_demo", "return_mean"): (default["return_mean"], np.array(list(good_return.values()))),
+                ("genil[genetic.crossover_step=1]", "normalized_score"):
+                    (default["normalized_score"], means["genetic.crossover_step=1"]["normalized_score"])}
+    for key, (a, b) in expected.items():
+        row = frame.loc[key]
+        assert row["mean_diff"] == pytest.approx(float(np.mean(a - b)), rel=1e-9)
+        assert row["p"] == pytest.approx(sps.ttest_rel(a, b).pvalue, rel=1e-9)
+    assert "`good_demo` (normalized_score, return_mean), `genil[genetic.crossover_step=1]` (normalized_score)" in text
+
+
+@pytest.mark.parametrize(("comparison", "message"), [
+    ('against = "good_demo"\nmetrics = ["spearman"]', "the good demo is compared on ['normalized_score', 'return_mean'] only"),
+    ('against = "good_demo"\nvariant = "x=1"\nmetrics = ["normalized_score"]', "the good demo has no variants"),
+    ('against = "genil"\nmetrics = ["normalized_score"]', "or its rows of another variant"),
+])
+def test_a_good_demo_or_variant_comparison_is_checked(comparison, message, tmp_path):
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN.format(demonstrators="0-5", family="tasks").replace(
+        'against = "trex"\nmetrics = ["spearman", "normalized_score"]', comparison))
+    with pytest.raises(GenilError, match=re.escape(message)):
+        load_plan(path)

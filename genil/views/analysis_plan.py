@@ -1,7 +1,11 @@
 """The pre-specified analysis: a committed plan file (``results/<preset>/analysis.toml``) and its one report.
 
 A plan names, before the rows exist, the method, the comparisons (the other
-method and its metrics), the tasks, the demonstrators whose rows count (one list
+arm and its metrics: another method, the method's own rows of another
+``variant`` such as ``genetic.crossover_step=1``, or ``good_demo``, each
+demonstrator's good demo: a one-sample test of the method's policy against
+it, on ``normalized_score`` (the good demo scores 1) or ``return_mean`` (its
+true return, from the demonstrators table)), the tasks, the demonstrators whose rows count (one list
 for every task, ``demonstrators = "5-24"``, or a ``[demonstrators]`` table
 with each task's own, since a demonstrator that fails the demonstrator checks
 is replaced by the next seed on its task only), the
@@ -33,12 +37,16 @@ from genil.core.tasks import TASKS
 from genil.estimators.paired import compare_paired, paired_verdict
 from genil.estimators.significance import AGGREGATE, holm_correct
 from genil.infra.errors import DataError, GenilError
-from genil.infra.results import table_path
+from genil.infra.results import read_table, table_path
 from genil.infra.store import write_text
 from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
-from genil.views.reports import comparison_rows, describe_unit, models_text, provenance, unit_means
+from genil.views.reports import arm_name, comparison_rows, describe_unit, models_text, provenance, unit_means
 
 PLAN_FILE = "analysis.toml"
+GOOD_DEMO = "good_demo"
+GOOD_DEMO_METRICS = ("normalized_score", "return_mean")
+"""The metrics on which a method is compared with its demonstrators' good demos."""
+DEMONSTRATORS_TABLE = "demonstrators.parquet"  # written by `python -m genil demos` (genil.pipeline.demonstrators)
 TESTS = ("paired-t",)
 FAMILIES = ("tasks", "plan")
 PerTask = tuple[tuple[str, tuple[int, ...]], ...]  # ((task, (demonstrator seed, ...)), ...)
@@ -73,8 +81,22 @@ def parse_demonstrators(text: str, where: str) -> tuple[int, ...]:
 
 
 @dataclass(frozen=True)
+class Comparison:
+    """One ``[[comparisons]]`` entry: the other arm (``against``: a method or :data:`GOOD_DEMO`; ``variant``: whose
+    rows) and its metrics."""
+
+    against: str
+    variant: str
+    metrics: tuple[str, ...]
+
+    @property
+    def arm(self) -> str:
+        return arm_name(self.against, self.variant)
+
+
+@dataclass(frozen=True)
 class AnalysisPlan:
-    """A validated plan file; ``comparisons`` is ``((other method, (metric, ...)), ...)``.
+    """A validated plan file; ``comparisons`` are :class:`Comparison` entries.
 
     ``demonstrators`` is ``((task, (seed, ...)), ...)`` in the order of ``tasks``;
     ``demonstrators_text`` is how the report states them (``"5-24"``, or
@@ -95,7 +117,7 @@ class AnalysisPlan:
     min_demonstrators: int
     report: str
     margins: tuple[tuple[str, float], ...]
-    comparisons: tuple[tuple[str, tuple[str, ...]], ...]
+    comparisons: tuple[Comparison, ...]
 
     def margin(self, metric: str) -> float | None:
         return dict(self.margins).get(metric)
@@ -179,22 +201,30 @@ def _margins(value: object, metrics: tuple[str, ...], path: Path) -> tuple[tuple
     return tuple((metric, float(margin)) for metric, margin in value.items())
 
 
-def _comparisons(value: object, method: str, metrics: tuple[str, ...], path: Path) -> tuple[tuple[str, tuple[str, ...]], ...]:
-    """The ``[[comparisons]]``: each another registered method and some of the plan's metrics, each method once."""
+def _comparisons(value: object, method: str, metrics: tuple[str, ...], path: Path) -> tuple[Comparison, ...]:
+    """The ``[[comparisons]]``: each another arm (a registered method, optionally of a ``variant``, or the good
+    demo) and some of the plan's metrics, each arm once."""
     _require(isinstance(value, list) and bool(value) and all(isinstance(e, dict) for e in value), path,
              "no [[comparisons]]; name at least one (against = \"trex\", metrics = [...])")
     comparisons = []
     for entry in value:
-        _require(set(entry) == {"against", "metrics"}, path, "each [[comparisons]] has exactly 'against' and 'metrics'")
-        against = _text(entry, "against", path, tuple(REGISTRY))
-        _require(against != method, path, f"a comparison is against another method than {method!r}")
+        _require(set(entry) in ({"against", "metrics"}, {"against", "variant", "metrics"}), path,
+                 "each [[comparisons]] has 'against' and 'metrics', and may have 'variant'")
+        against = _text(entry, "against", path, (*REGISTRY, GOOD_DEMO))
+        variant = _text(entry, "variant", path) if "variant" in entry else "default"
+        _require(bool(variant), path, "a comparison's variant is a rows' label such as \"genetic.crossover_step=1\"")
+        _require(against != method or variant != "default", path,
+                 f"a comparison is against another method than {method!r}, or its rows of another variant")
+        _require(against != GOOD_DEMO or variant == "default", path, "the good demo has no variants")
         chosen = _names(entry["metrics"], f"the comparison with {against!r}: metrics", path)
         _require(set(chosen) <= set(metrics), path,
                  f"the comparison with {against!r} names metrics outside metrics: {sorted(set(chosen) - set(metrics))}")
-        comparisons.append((against, chosen))
-    againsts = [a for a, _ in comparisons]
-    _require(len(set(againsts)) == len(againsts), path,
-             f"[[comparisons]] against {sorted({a for a in againsts if againsts.count(a) > 1})} more than once; "
+        _require(against != GOOD_DEMO or set(chosen) <= set(GOOD_DEMO_METRICS), path,
+                 f"the good demo is compared on {list(GOOD_DEMO_METRICS)} only, not {sorted(set(chosen) - set(GOOD_DEMO_METRICS))}")
+        comparisons.append(Comparison(against, variant, chosen))
+    arms = [c.arm for c in comparisons]
+    _require(len(set(arms)) == len(arms), path,
+             f"[[comparisons]] against {sorted({a for a in arms if arms.count(a) > 1})} more than once; "
              "give each method one comparison")
     return tuple(comparisons)
 
@@ -245,14 +275,36 @@ def _complete_tasks(rows: pd.DataFrame, plan: AnalysisPlan, methods: tuple[str, 
     return pd.concat(keep, ignore_index=True), notes
 
 
+def _arms(plan: AnalysisPlan, comparison: Comparison, metric: str, results_dir: Path) -> tuple[pd.DataFrame, list[str]]:
+    """The rows of ``metric`` of the plan's method and of the comparison's arm (good demo: one per run of the
+    method, at the good demo's value on its demonstrator); notes on what was left out."""
+    against = plan.method if comparison.against == GOOD_DEMO else comparison.against
+    chosen, _, notes = comparison_rows(results_dir, plan.preset, plan.method, against, metric, tasks=plan.tasks,
+                                       demonstrators=dict(plan.demonstrators), variant_b=comparison.variant)
+    if comparison.against != GOOD_DEMO:
+        return chosen, notes
+    good = chosen.assign(method=GOOD_DEMO, config_hash=GOOD_DEMO, value=1.0)
+    if metric == "return_mean":
+        recorded = read_table(table_path(results_dir, plan.preset, DEMONSTRATORS_TABLE),
+                              ("task", "demonstrator", "role", "true_return"))
+        recorded = recorded[recorded["role"] == "good"].set_index(["task", "demonstrator"])["true_return"]
+        pairs = list(zip(good["task"], good["demonstrator"].astype(int), strict=True))
+        missing = sorted({f"{t} {d}" for t, d in pairs if (t, d) not in recorded.index})
+        if missing:
+            raise DataError(f"the demonstrators table has no good demo of {', '.join(missing)}; record the "
+                            "demonstrators with `python -m genil demos` into this results folder")
+        good = good.assign(value=[float(recorded.loc[pair]) for pair in pairs])
+    return pd.concat([chosen, good], ignore_index=True), notes
+
+
 def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, list[str], list[pd.DataFrame]]:
     """Every (comparison, metric, task) row of the plan, Holm per the plan's family; notes; the rows used."""
     results, notes, used = [], [], []
-    for other, metrics in plan.comparisons:
-        for metric in metrics:
+    for comparison in plan.comparisons:
+        other = comparison.arm
+        for metric in comparison.metrics:
             try:
-                chosen, _, extra = comparison_rows(results_dir, plan.preset, plan.method, other, metric,
-                                                   tasks=plan.tasks, demonstrators=dict(plan.demonstrators))
+                chosen, extra = _arms(plan, comparison, metric, results_dir)
                 chosen, incomplete = _complete_tasks(chosen, plan, (plan.method, other))
             except DataError as error:
                 raise DataError(f"plan {plan.path} ({other} / {metric}): {error} (the plan file says how)") from None
@@ -278,7 +330,7 @@ def write_plan_report(plan: AnalysisPlan, results_dir: Path) -> str:
     table, notes, used = _plan_rows(plan, results_dir)
     rows = pd.concat(used, ignore_index=True)
     shown = table.rename(columns={"method_b": "against"})
-    against = ", ".join(f"`{b}` ({', '.join(ms)})" for b, ms in plan.comparisons)
+    against = ", ".join(f"`{c.arm}` ({', '.join(c.metrics)})" for c in plan.comparisons)
     margins = ", ".join(f"`{m}` ±{v:g}" for m, v in plan.margins) or "none"
     family = ("across the tasks of each comparison and metric" if plan.family == "tasks"
               else "across every test of the plan")

@@ -250,10 +250,15 @@ def _from_demonstrators(rows: pd.DataFrame, demonstrators: Sequence[int] | Mappi
                   f"{join_sorted(wanted.get(task, []))} asked for, {of(task)} in the table)" for task in emptied]
 
 
+def arm_name(method: str, variant: str) -> str:
+    """How a method's rows of one variant are named beside other arms: ``method``, or ``method[variant]``."""
+    return method if variant == "default" else f"{method}[{variant}]"
+
+
 def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str, *,
                     tasks: Sequence[str] | None = None,
                     demonstrators: Sequence[int] | Mapping[str, Sequence[int]] | None = None,
-                    ) -> tuple[pd.DataFrame, list[str], list[str]]:
+                    variant_b: str = "default") -> tuple[pd.DataFrame, list[str], list[str]]:
     """The rows of ``metric`` for ``a`` and ``b`` on their common tasks (registry order), and the notes on what was left out.
 
     Values that are undefined (NaN, e.g. ``spearman_above_good`` with fewer
@@ -262,9 +267,13 @@ def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str,
     ``demonstrators`` (None: all; a sequence: the same for every task; a
     mapping task -> sequence: each task its own) restrict the rows, and a task
     with no rows from its demonstrators is named in the notes. No task in common,
-    or a method or demonstrators without any rows, is a :class:`DataError` listing what exists.
+    or a method or demonstrators without any rows, is a :class:`DataError` listing what exists. ``a``'s rows are
+    its default variant's; ``b``'s those of ``variant_b``, named :func:`arm_name` (``b`` itself when default).
     """
-    rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks)
+    rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks, variant=None)
+    arm = rows["method"].eq(b) & rows["variant"].eq(variant_b)
+    rows = rows[rows["method"].eq(a) & rows["variant"].eq("default") | arm].copy()
+    rows.loc[arm[arm].index, "method"] = b = arm_name(b, variant_b)
     notes = []
     if demonstrators is not None:
         rows, notes = _from_demonstrators(rows, demonstrators, f"{metric!r} rows of {a!r} or {b!r} in preset {preset!r}")
