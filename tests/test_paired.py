@@ -300,3 +300,19 @@ def test_a_good_demo_or_variant_comparison_is_checked(comparison, message, tmp_p
         'against = "trex"\nmetrics = ["spearman", "normalized_score"]', comparison))
     with pytest.raises(GenilError, match=re.escape(message)):
         load_plan(path)
+
+
+def test_a_planned_task_where_an_arm_has_no_rows_yet_is_left_out_not_an_error(nested_results, tmp_path, markdown_tables):
+    """An interim table: D-REX has run on HalfCheetah only, so Hopper waits (named in the notes)."""
+    import shutil
+
+    results = tmp_path / "results"
+    shutil.copytree(nested_results, results)
+    runs = pd.read_parquet(table_path(results, "small"))
+    drex = runs[(runs["method"] == "trex") & (runs["task"] == "halfcheetah")].assign(method="drex")
+    upsert(table_path(results, "small"), drex, RUN_KEY, RUN_COLUMNS)
+    path = tmp_path / "plan.toml"
+    path.write_text(PLAN.format(demonstrators="0-5", family="tasks").replace('against = "trex"', 'against = "drex"'))
+    text = write_plan_report(load_plan(path), results)
+    assert [r[2] for r in markdown_tables(text)[0][1:]] == ["`halfcheetah`"] * 2
+    assert "hopper left out until its cells are complete: no rows of both `genil` and `drex`" in text
