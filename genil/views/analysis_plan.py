@@ -279,16 +279,12 @@ def _arms(plan: AnalysisPlan, comparison: Comparison, metric: str, results_dir: 
     """The rows of ``metric`` of the plan's method and of the comparison's arm (good demo: one per run of the
     method, at the good demo's value on its demonstrator); notes on what was left out."""
     against = plan.method if comparison.against == GOOD_DEMO else comparison.against
-    # All tasks, then the plan's: a planned task where an arm has no rows yet is left out like an incomplete one.
-    chosen, common, notes = comparison_rows(results_dir, plan.preset, plan.method, against, metric,
+    # A planned task where an arm has no rows yet is left out like an incomplete one.
+    chosen, common, notes = comparison_rows(results_dir, plan.preset, plan.method, against, metric, tasks=plan.tasks,
                                             demonstrators=dict(plan.demonstrators), variant_b=comparison.variant)
-    chosen = chosen[chosen["task"].isin(plan.tasks)]
     notes = [n for n in notes if not n.startswith("skipped")]
     notes += [f"{task} left out until its cells are complete: no rows of both `{plan.method}` and `{comparison.arm}`"
               for task in plan.tasks if task not in common]
-    if chosen.empty:
-        raise DataError(f"no planned task has rows of both `{plan.method}` and `{comparison.arm}`; run the planned "
-                        "cells first")
     if comparison.against != GOOD_DEMO:
         return chosen, notes
     good = chosen.assign(method=GOOD_DEMO, config_hash=GOOD_DEMO, value=1.0)

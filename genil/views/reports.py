@@ -270,7 +270,9 @@ def comparison_rows(results_dir: Path, preset: str, a: str, b: str, metric: str,
     or a method or demonstrators without any rows, is a :class:`DataError` listing what exists. ``a``'s rows are
     its default variant's; ``b``'s those of ``variant_b``, named :func:`arm_name` (``b`` itself when default).
     """
-    rows = load_metric(results_dir, preset, metric, methods=[a, b], tasks=tasks, variant=None)
+    rows = load_metric(results_dir, preset, metric, methods=[a, b], variant=None)
+    if tasks is not None:  # a task where one arm has no rows is skipped below and named, like any other
+        rows = select(rows, what=f"{metric!r} rows of {a!r} or {b!r} in preset {preset!r}", tasks=tasks)
     arm = rows["method"].eq(b) & rows["variant"].eq(variant_b)
     rows = rows[rows["method"].eq(a) & rows["variant"].eq("default") | arm].copy()
     rows.loc[arm[arm].index, "method"] = b = arm_name(b, variant_b)
