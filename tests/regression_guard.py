@@ -357,7 +357,8 @@ def shuffled_ranks(seed: int = 0) -> Iterator[None]:
         shuffled = RankedSet(
             pool=ranked.pool,
             trajectories=tuple(
-                RankedTrajectory(t.indices, np.full(len(t), ranked.trajectories[p].mean_rank), t.origin)
+                RankedTrajectory(t.indices, np.full(len(t), ranked.trajectories[p].mean_rank), t.origin,
+                                 terminated=t.terminated)
                 for t, p in zip(ranked.trajectories, perm, strict=True)
             ),
         )
@@ -464,9 +465,9 @@ def inverted_noise_order() -> Iterator[None]:
 
     class Inverted(RankedSet):
         @classmethod
-        def from_observations(cls, observations, ranks, origins=None):
+        def from_observations(cls, observations, ranks, origins=None, terminated=None):
             top = max(ranks)
-            return RankedSet.from_observations(observations, [top - r for r in ranks], origins)
+            return RankedSet.from_observations(observations, [top - r for r in ranks], origins, terminated)
 
     with mock.patch.object(drex, "RankedSet", Inverted):
         yield

@@ -16,6 +16,7 @@ a fresh cache, so no demonstrator is trained outside the slow tests.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -388,3 +389,61 @@ def test_a_corrupted_cache_entry_is_recomputed_not_trusted(finished_run, tmp_pat
         fresh, before = RewardModel.load(directory / "reward.pt").state_dict(), first.directory / "reward.pt"
         for key, tensor in RewardModel.load(before).state_dict().items():
             assert torch.equal(tensor, fresh[key])
+
+
+WORKER_POOL_SCRIPT = """
+import time
+
+from genil.pipeline.workers import WorkerPool, in_worker
+
+if __name__ == "__main__":
+    pool = WorkerPool(2, 1)
+    futures = [pool.submit(in_worker, time.sleep, 300) for _ in range(2)]
+    deadline = time.time() + 120
+    while len(pool.pids()) < 2 and time.time() < deadline:
+        time.sleep(0.1)
+    print(" ".join(map(str, sorted(pool.pids()))), flush=True)
+    time.sleep(300)
+"""
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                if int(Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    found.append(int(entry))
+            except (OSError, IndexError, ValueError):
+                pass
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads the process table from /proc (Linux)")
+def test_sigkill_to_the_grid_process_leaves_none_of_its_processes(tmp_path):
+    """The pool's workers are children of the forkserver, so nothing tells them the grid process died; each
+    watches it and ends within a second, and the forkserver and resource tracker end with it."""
+    script = tmp_path / "pool.py"
+    script.write_text(WORKER_POOL_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        workers = [int(pid) for pid in parent.stdout.readline().split()]
+        helpers = _children(parent.pid)  # the forkserver and the resource tracker
+        assert len(workers) == 2 and helpers
+        parent.kill()
+        parent.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline and any(_running(pid) for pid in workers + helpers):
+            time.sleep(0.2)
+        assert not [pid for pid in workers + helpers if _running(pid)], "a process of the grid outlived it"
+    finally:
+        for pid in [parent.pid, *_children(parent.pid)]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

@@ -16,16 +16,10 @@ shared directory, or merge the per-worker tables afterwards).
 
 from __future__ import annotations
 
-import contextlib
 import itertools
-import multiprocessing
-import os
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from collections.abc import Sequence
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +34,7 @@ from genil.infra.store import check_writable
 from genil.pipeline.demos import load_or_create_demos
 from genil.pipeline.run_spec import RunContext, RunSpec
 from genil.pipeline.runner import RunResult, check_stage, execute, preflight
+from genil.pipeline.workers import WorkerPool, in_worker, stoppable
 
 MAX_SEED = 2**63 - 1  # seeds are stored in int64 table columns
 
@@ -103,62 +98,6 @@ def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], p
     return specs
 
 
-_IN_CALL = False
-"""In a worker process: whether it is running a cell (an interrupt then unwinds it) or waiting for one."""
-
-
-def _on_interrupt(signum, frame) -> None:
-    if _IN_CALL:
-        raise KeyboardInterrupt
-    os._exit(130)
-
-
-def _worker_init(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-    signal.signal(signal.SIGINT, _on_interrupt)
-
-
-def _in_worker(function: Callable, *args):
-    """Run ``function(*args)`` in a pool worker; an interrupt unwinds it (its files stay whole) and ends the worker.
-
-    A worker that went on after an interrupt would start the cells queued for it; ending it breaks the pool,
-    which cancels them.
-    """
-    global _IN_CALL
-    _IN_CALL = True
-    try:
-        return function(*args)
-    except KeyboardInterrupt:
-        os._exit(130)
-    finally:
-        _IN_CALL = False
-
-
-@contextlib.contextmanager
-def _stoppable(pool: ProcessPoolExecutor) -> Iterator[None]:
-    """SIGTERM to this process stops the pool's workers as SIGINT to the process group does: each worker is
-    interrupted (and ends), then this process raises KeyboardInterrupt. A broken pool (a worker ended) is a
-    GenilError."""
-    def on_term(signum, frame) -> None:
-        for process in list(pool._processes.values()):  # the executor exposes its workers nowhere else
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(process.pid, signal.SIGINT)
-        raise KeyboardInterrupt
-
-    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread
-    previous = signal.signal(signal.SIGTERM, on_term) if main else None
-    try:
-        yield
-    except BrokenProcessPool:
-        raise GenilError("a grid worker process ended before its cell did (interrupted or killed); finished "
-                         "cells are kept: run the same command again to resume") from None
-    finally:
-        if main:
-            signal.signal(signal.SIGTERM, previous)
-
-
 def _execute(run: RunContext, options: GridOptions) -> RunResult:
     return execute(run, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
                    command=options.command, quiet=options.quiet)
@@ -174,11 +113,9 @@ def make_demo_sets(requests: Sequence[tuple[ExperimentConfig, int]], cache_dir: 
     n = len(requests)
     if jobs <= 1 or n <= 1:
         return [_make_demos(config, d, cache_dir, quiet, check) for config, d in requests]
-    context = multiprocessing.get_context("forkserver")
-    with ProcessPoolExecutor(min(jobs, n), mp_context=context, initializer=_worker_init,
-                             initargs=(torch_threads,)) as pool, _stoppable(pool):
+    with WorkerPool(min(jobs, n), torch_threads) as pool, stoppable(pool):
         configs, demonstrators = zip(*requests, strict=True)
-        return list(pool.map(_in_worker, [_make_demos] * n, configs, demonstrators, [cache_dir] * n, [quiet] * n,
+        return list(pool.map(in_worker, [_make_demos] * n, configs, demonstrators, [cache_dir] * n, [quiet] * n,
                              [check] * n))
 
 
@@ -237,10 +174,8 @@ def run_grid(specs: Sequence[RunSpec], options: GridOptions, jobs: int = 1) -> l
             except GenilError as error:
                 failures.append(f"{spec.label()}: {error}")
     else:
-        context = multiprocessing.get_context("forkserver")
-        with (ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_init,
-                                  initargs=(options.torch_threads,)) as pool, _stoppable(pool)):
-            futures = {pool.submit(_in_worker, _execute, run, options): spec for spec, run in zip(specs, runs, strict=True)}
+        with WorkerPool(jobs, options.torch_threads) as pool, stoppable(pool):
+            futures = {pool.submit(in_worker, _execute, run, options): spec for spec, run in zip(specs, runs, strict=True)}
             for future in as_completed(futures):
                 try:
                     results.append(future.result())
