@@ -18,6 +18,7 @@ from genil.configuration.arguments import (
     RUN_SEED,
     Parser,
     add_device,
+    add_launcher,
     add_methods,
     add_overrides,
     add_preset,
@@ -89,7 +90,22 @@ def cmd_grid(args: argparse.Namespace) -> int:
     if args.storage and args.skip_recorded:
         raise GenilError("--skip-recorded is for a local grid; a study on --storage already skips its finished cells "
                          "(drop one of the two)")
-    if args.storage:
+    if args.launcher and not args.storage:
+        raise GenilError("--launcher starts workers that share a study: give --storage URL (postgresql://... on a "
+                         "cluster; `python -m genil db start` runs one on this machine)")
+    if args.launcher:
+        from genil.infra.progress import make_log
+        from genil.pipeline.grid import grid_worker
+        from genil.pipeline.launcher import Launch, launch_workers
+
+        launch = Launch(args.launcher, args.workers, args.launch_dir or args.cache_dir / "submitit",
+                        args.slurm_partition, args.slurm_time, args.torch_threads)
+        counts = launch_workers(grid_worker, (specs, options, args.storage, args.study_name, args.heartbeat), launch,
+                                make_log(quiet=False))
+        if counts is not None:
+            print(f"{len(counts)} workers ran {sum(counts)} of {len(specs)} cells of study {args.study_name!r} "
+                  f"({', '.join(map(str, counts))})")
+    elif args.storage:
         done = run_grid_distributed(specs, options, args.storage, args.study_name, heartbeat=args.heartbeat)
         print(f"this worker ran {done} of {len(specs)} cells of study {args.study_name!r}")
     else:
@@ -209,6 +225,7 @@ def _add_grid(sub) -> None:
     grid.add_argument("--heartbeat", type=float, default=30.0,
                       help="seconds between a running cell's heartbeats on --storage; 4 missed beats mark it failed "
                            "and another worker runs it again (default: 30)")
+    add_launcher(grid)
     grid.add_argument("--skip-recorded", action="store_true",
                       help="leave out the cells whose rows are already in --results-dir (to resume without the cache "
                            "that made them; their demo sets must be the recorded ones: see `demos restore`)")

@@ -269,3 +269,36 @@ def test_a_lost_database_is_one_line_without_thread_tracebacks(postgres, run_cac
         postgres.start()
     err = worker.log.read_text()
     assert err.count("\n") == 1 and err.startswith("error: lost the connection to the Optuna storage"), err
+
+
+def test_the_local_launcher_submits_workers_that_run_every_cell_once(postgres, run_cache, tmp_path, capsys):
+    """`grid --launcher local --workers 2`: the submission path a SLURM job array takes, with submitit's local
+    executor; the two workers share the study, every cell runs once, and the table equals a one-process run."""
+    url = postgres.database("grid_launched")
+    results, launches = tmp_path / "results", tmp_path / "launches"
+    specs = expand(["halfcheetah"], ["genil", "trex"], [0, 1], "smoke", FAST[1::2])
+    run_grid(specs, GridOptions(stage="extrapolation", results_dir=tmp_path / "reference",
+                                cache_dir=_fresh_cache(tmp_path / "reference-cache"), quiet=True))
+    code = genil_main(["grid", *GRID, "--storage", url, "--study-name", "launched", "--launcher", "local",
+                       "--workers", "2", "--launch-dir", str(launches), "--cache-dir", str(run_cache),
+                       "--results-dir", str(results), "--heartbeat", "2", "--quiet"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert f"2 workers ran {len(specs)} of {len(specs)} cells of study 'launched'" in out
+    assert "submitted 2 workers (local)" in err and len(list(launches.glob("*/*_result.pkl"))) == 2
+    study = _study(url, "launched")
+    complete = sorted(t.user_attrs["cell"] for t in study.get_trials(states=(TrialState.COMPLETE,)))
+    assert complete == sorted(spec.label() for spec in specs), "every cell exactly once"
+    got, expected = (read_table(table_path(d, "smoke")) for d in (results, tmp_path / "reference"))
+    key = list(RUN_KEY)
+    pd.testing.assert_frame_equal(got.sort_values(key).reset_index(drop=True),
+                                  expected.sort_values(key).reset_index(drop=True))
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--launcher", "local"], "--launcher starts workers that share a study: give --storage URL"),
+    (["--launcher", "slurm", "--storage", "sqlite:///x.db"], "--launcher slurm needs --slurm-partition NAME"),
+])
+def test_a_launch_without_its_settings_is_refused(extra, message, tmp_path, capsys):
+    code = genil_main(["grid", *GRID, *extra, "--results-dir", str(tmp_path / "r"), "--cache-dir", str(tmp_path / "c")])
+    assert code == 2 and message in capsys.readouterr().err

@@ -380,3 +380,22 @@ def test_unreachable_storage_url_exits_2(tmp_path):
     assert result.returncode == 2
     assert "error: cannot open Optuna storage 'postgresql://nouser@127.0.0.1:1/x'" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_the_local_launcher_runs_the_sweep_in_two_workers_on_one_study(sweep_cache, tmp_path, capsys):
+    """`run --launcher local --workers 2`: each submitted worker runs this sweep on the shared storage (here the
+    default SQLite file); together they finish the study's trials once each."""
+    results, launches = tmp_path / "results", tmp_path / "launches"
+    argv = _args(sweep_cache, results, "--trials", "4", "--seeds", "1", "--heldout-seeds", "0", "--heartbeat", "2",
+                 "--quiet", "--launcher", "local", "--workers", "2", "--launch-dir", str(launches))
+    from ablations.sweep.cli import worker_argv
+
+    assert worker_argv(argv) == _args(sweep_cache, results, "--trials", "4", "--seeds", "1", "--heldout-seeds",
+                                            "0", "--heartbeat", "2", "--quiet")
+    assert sweep.main(argv) == 0, capsys.readouterr().err
+    assert "submitted 2 workers (local)" in capsys.readouterr().err
+    assert len(list(launches.glob("*/*_result.pkl"))) == 2
+    study = optuna.load_study(study_name=STUDY, storage=sweep.default_storage(results, "smoke"))
+    finished = _finished(study)
+    assert len(finished) == 4 and len({tuple(sorted(t.params.items())) for t in finished}) == 4
+    assert not [t for t in study.trials if t.state == TrialState.RUNNING]

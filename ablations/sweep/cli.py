@@ -19,7 +19,15 @@ from ablations.sweep.space import DEFAULT_PARAMS, Param, known_params, parse_spa
 from ablations.sweep.study import context_from_study, open_sweep_study
 from ablations.sweep.workers import run_worker, stale_retry
 from genil.cli import guarded
-from genil.configuration.arguments import TASK_NAMES, Parser, add_overrides, add_run_options, add_tasks, default_cache
+from genil.configuration.arguments import (
+    TASK_NAMES,
+    Parser,
+    add_launcher,
+    add_overrides,
+    add_run_options,
+    add_tasks,
+    default_cache,
+)
 from genil.infra.errors import ConfigError, GenilError
 from genil.infra.progress import Log, make_log
 from genil.infra.studies import (
@@ -69,8 +77,47 @@ def build_parser() -> argparse.ArgumentParser:
                              f"Optuna records them); after {STALE_AFTER_BEATS} missed beats the trial is marked failed "
                              "and its parameters are run again (default: 30)")
     add_run_options(parser)
+    add_launcher(parser)
     parser.add_argument("--verbose", action="store_true", help="also show every run's own progress lines")
     return parser
+
+
+LAUNCH_FLAGS = ("--launcher", "--workers", "--slurm-partition", "--slurm-time", "--launch-dir")
+
+
+def worker_argv(argv: Sequence[str]) -> list[str]:
+    """``argv`` less the launch flags (each takes one value): what each launched worker runs."""
+    kept, skip = [], False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item in LAUNCH_FLAGS:
+            skip = True
+        elif not item.startswith(tuple(f"{flag}=" for flag in LAUNCH_FLAGS)):
+            kept.append(item)
+    return kept
+
+
+def sweep_worker(argv: Sequence[str]) -> int:
+    """One launched sweep worker: ``python -m ablations.sweep run`` with ``argv``; its exit status."""
+    return main(["run", *argv])
+
+
+def launch(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    """``run --launcher``: the same sweep in ``args.workers`` workers on one shared --storage (see
+    :mod:`genil.pipeline.launcher`)."""
+    from genil.pipeline.launcher import Launch, launch_workers
+
+    if args.storage is None and args.launcher == "slurm":
+        raise GenilError("--launcher slurm: workers on other machines need a shared --storage (postgresql://...)")
+    storage = args.storage or default_storage(args.results_dir, args.preset)
+    worker = [*worker_argv(argv), "--storage", storage] if args.storage is None else worker_argv(argv)
+    folder = args.launch_dir or Path(args.cache_dir) / "submitit"
+    codes = launch_workers(sweep_worker, (worker,), Launch(args.launcher, args.workers, folder, args.slurm_partition,
+                                                            args.slurm_time, args.torch_threads), make_log(quiet=False))
+    if codes is not None and any(codes):
+        raise GenilError(f"{sum(1 for c in codes if c)} of {len(codes)} sweep workers failed; their logs are in {folder}")
+    return 0
 
 
 def study_name_for(template: str, task: str, objective: str, preset: str, n_tasks: int) -> str:
@@ -183,6 +230,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.cache_dir is None:
             args.cache_dir = default_cache()
         torch.set_num_threads(max(1, args.torch_threads))
+        if args.launcher:
+            if mode != "run":
+                raise GenilError("--launcher starts workers of `run`; a summary is read by one process")
+            return launch(args, argv)
         return sweep(args, mode)
 
     return guarded(run)

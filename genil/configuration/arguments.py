@@ -157,3 +157,18 @@ def add_methods(parser: argparse.ArgumentParser, flag: str = "--methods", help: 
 def add_stage(parser: argparse.ArgumentParser, default: str) -> None:
     parser.add_argument("--stage", default=default, type=one_of("stage", lambda: STAGES),
                         help=f"{' | '.join(STAGES)} (default: {default})")
+
+
+def add_launcher(parser: argparse.ArgumentParser) -> None:
+    """``--launcher``, ``--workers`` and the SLURM job's settings (see :mod:`genil.pipeline.launcher`)."""
+    parser.add_argument("--launcher", choices=("local", "slurm"), default=None,
+                        help="submit --workers workers on --storage through submitit: `slurm` as one job array, "
+                             "`local` as subprocesses here, waited for (default: this process is the one worker)")
+    parser.add_argument("--workers", type=whole_number("--workers", 1, 10_000), default=2,
+                        help="workers --launcher submits (default: 2)")
+    parser.add_argument("--slurm-partition", default=None, help="the SLURM partition the workers queue on")
+    parser.add_argument("--slurm-time", type=whole_number("--slurm-time", 1, 60 * 24 * 30), default=60,
+                        help="each worker's time limit in minutes (default: 60); a cell a worker leaves unfinished "
+                             "goes back to the study")
+    parser.add_argument("--launch-dir", type=Path, default=None,
+                        help="submitit's job files and logs (default: <cache>/submitit; on a cluster, a shared folder)")

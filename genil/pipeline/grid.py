@@ -329,3 +329,13 @@ def run_grid_distributed(specs: Sequence[RunSpec], options: GridOptions, storage
         raise GenilError(f"{len(errors)} of {len(cells)} cells failed:\n  "
                          + "\n  ".join(f"{label}: {message}" for label, message in sorted(errors.items())))
     return done
+
+
+def grid_worker(specs: Sequence[RunSpec], options: GridOptions, storage: str, study_name: str,
+                heartbeat: float) -> int:
+    """One worker of a launched grid (:mod:`genil.pipeline.launcher`): ``options.torch_threads`` torch threads,
+    then :func:`run_grid_distributed`; returns the cells it ran."""
+    import torch
+
+    torch.set_num_threads(options.torch_threads)
+    return run_grid_distributed(specs, options, storage, study_name, heartbeat=heartbeat)
