@@ -269,7 +269,7 @@ BAD_INPUTS = [
     BadInput("unreadable results table", r"results table .*runs\.parquet cannot be read .*restore it or delete it",
              cli=["run", "--task", TASK, "--method", "trex", "--preset", "smoke"], setup=_garbage_table),
     # Tracebacks an outside probe found (now refused before any compute):
-    BadInput("seed beyond int64", r"seed 99999999999999999999999 is out of range; a seed must be an integer in 0\.\.",
+    BadInput("seed beyond int64", r"--seed: a seed must be an integer in 0\.\.\d+, got 99999999999999999999999",
              cli=[*RUN, "--seed", "99999999999999999999999"]),
     BadInput("policy.ppo.batch_size=1", r"policy\.ppo\.batch_size must be an integer >= 2 \(SB3 normalises advantages per batch\), got 1", cli=[*RUN, "--set", "policy.ppo.batch_size=1"]),
     BadInput("policy.ppo.n_steps=1", r"policy\.ppo\.n_steps must be an integer >= 2 \(a rollout needs more than one step\), got 1", cli=[*RUN, "--set", "policy.ppo.n_steps=1"]),
