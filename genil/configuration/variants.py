@@ -47,12 +47,12 @@ def _flat(data: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def changes(config: ExperimentConfig, sections: Sequence[str]) -> dict[str, Any]:
-    """``section.field -> value`` (JSON values) of every field of ``sections`` that differs from the preset's own
-    config; ``sections``: a method's plus :data:`RUN_SECTIONS`."""
+def changes(config: ExperimentConfig, sections: Sequence[str] | None = None) -> dict[str, Any]:
+    """``section.field -> value`` (JSON values) of every field that differs from the preset's own config; with
+    ``sections`` (a method's plus :data:`RUN_SECTIONS`) only theirs."""
     mine, base = _flat(to_dict(config)), _flat(to_dict(preset(config.preset, config.task)))
     return {name: value for name, value in sorted(mine.items())
-            if name.split(".", 1)[0] in sections and base.get(name) != value}
+            if (sections is None or name.split(".", 1)[0] in sections) and base.get(name) != value}
 
 
 def _canonical(value: Any) -> str:
@@ -60,6 +60,9 @@ def _canonical(value: Any) -> str:
         return str(value).lower()
     if isinstance(value, list):
         return ",".join(_canonical(v) for v in value)
+    if isinstance(value, float):
+        text = repr(value)
+        return text.removesuffix(".0")
     return "none" if value is None else str(value)
 
 
@@ -92,8 +95,9 @@ def _read(path: Path) -> dict:
 
 def check_variant(results_dir: Path, variant: str, config: ExperimentConfig, sections: Sequence[str]) -> dict[str, Any]:
     """Raise :class:`ConfigError` unless ``variant`` may label ``config`` of a run reading ``sections``; returns
-    its changes."""
-    change = changes(config, sections)
+    its changes: for ``default`` those of ``sections`` (none allowed), for any other label all of them (what the
+    registry records, so one label given to several methods names one configuration)."""
+    change = changes(config, sections if variant == "default" else None)
     if variant == "default":
         if change:
             raise ConfigError(
