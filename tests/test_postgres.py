@@ -302,3 +302,21 @@ def test_the_local_launcher_submits_workers_that_run_every_cell_once(postgres, r
 def test_a_launch_without_its_settings_is_refused(extra, message, tmp_path, capsys):
     code = genil_main(["grid", *GRID, *extra, "--results-dir", str(tmp_path / "r"), "--cache-dir", str(tmp_path / "c")])
     assert code == 2 and message in capsys.readouterr().err
+
+
+def test_a_sweep_summary_on_a_server_without_a_sweep_creates_nothing(postgres, tmp_path, capsys):
+    """A summary is a view: on a database where no sweep ran it says so and leaves the database without tables."""
+    import sqlalchemy
+
+    from ablations.sweep import main as sweep_main
+
+    url = postgres.database("no_sweep_here")
+    code = sweep_main(["summary", "--task", "halfcheetah", "--storage", url, "--results-dir", str(tmp_path / "r"),
+                       "--cache-dir", str(tmp_path / "c"), "--quiet"])
+    assert code == 2 and "holds no Optuna study tables, so no sweep ran there" in capsys.readouterr().err
+    engine = sqlalchemy.create_engine(url)
+    try:
+        with engine.connect() as connection:
+            assert sqlalchemy.inspect(connection).get_table_names() == []
+    finally:
+        engine.dispose()

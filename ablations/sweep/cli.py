@@ -157,6 +157,22 @@ def _prepare_demos(ctx: SweepContext, cache_dir: Path, log: Log, heldout: int) -
         load_or_create_demos(config, cache_dir, log, demonstrator)
 
 
+def _has_optuna_tables(url: str) -> bool:
+    """Whether the database server at ``url`` already has Optuna's tables; looked up without creating them (opening
+    an Optuna RDB storage would). Unreachable: an error naming the URL."""
+    import sqlalchemy
+
+    engine = sqlalchemy.create_engine(url)
+    try:
+        with engine.connect() as connection:
+            return sqlalchemy.inspect(connection).has_table("studies")
+    except sqlalchemy.exc.SQLAlchemyError as error:
+        raise GenilError(f"cannot reach the sweep storage {redact(url)} ({type(error).__name__}); check the URL "
+                         "and that the database is running") from None
+    finally:
+        engine.dispose()
+
+
 def sweep(args: argparse.Namespace, mode: str) -> int:
     # Study.optimize logs every failed trial with its traceback; this worker logs each trial itself,
     # and an error that stops it reaches the user as one `error:` line.
@@ -174,6 +190,9 @@ def sweep(args: argparse.Namespace, mode: str) -> int:
     if mode == "summary" and stored is not None and not stored.is_file():  # a view reads; it creates no storage
         raise GenilError(f"no sweep storage at {stored}; run `python -m ablations.sweep run ...` first, or pass "
                          "the --storage (and --results-dir) that sweep used")
+    if mode == "summary" and stored is None and not _has_optuna_tables(storage_url):
+        raise GenilError(f"{redact(storage_url)} holds no Optuna study tables, so no sweep ran there; run "
+                         "`python -m ablations.sweep run ...` on it first, or pass the --storage that sweep used")
     with storage_connection(storage_url):
         return _sweep(args, mode, space, log, storage_url)
 
