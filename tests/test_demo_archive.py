@@ -184,6 +184,22 @@ def test_skip_recorded_runs_only_the_missing_cell_on_a_fresh_cache(committed):
     assert run_grid(expand(**SPECS), options) == [], "now every cell is recorded"
 
 
+def test_skip_recorded_runs_a_cell_cut_to_part_of_its_rows_again(committed):
+    """A run writes all its rows at once, so a cell left with one policy row (or one PPO model's) was cut by hand:
+    it is not recorded, and it runs again."""
+    results, fresh = committed
+    runs_path = results / "smoke" / "runs.parquet"
+    table = pd.read_parquet(runs_path)
+    cell = (table["method"] == "genil") & (table["demonstrator"] == 0)
+    one_row = cell & (table["stage"] == "policy") & ~((table["trial"] == 0) & (table["metric"] == "return_mean"))
+    second_model = (table["method"] == "trex") & (table["demonstrator"] == 1) & (table["trial"] == 1)
+    assert one_row.sum() > 1 and second_model.any()
+    pd.DataFrame(table[~one_row & ~second_model]).to_parquet(runs_path)
+    options = GridOptions(stage="all", results_dir=results, cache_dir=fresh, quiet=True, skip_recorded=True)
+    ran = run_grid(expand(**SPECS), options)
+    assert sorted((r.spec.method, r.spec.demonstrator) for r in ran) == [("genil", 0), ("trex", 1)]
+
+
 def test_skip_recorded_refuses_a_demo_set_that_is_not_the_recorded_one(committed, capsys):
     results, fresh = committed
     rows_path = results / "smoke" / "demonstrators.parquet"

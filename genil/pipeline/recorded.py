@@ -1,11 +1,12 @@
 """``grid --skip-recorded``: leave out the cells whose rows are already in the results tables.
 
 A grid resumes from its run directories in the cache; when the cache is gone (a new machine, a lost
-disk) the committed rows are what is left. A cell counts as recorded when the runs table holds
-policy rows of it (with ``--stage extrapolation``: extrapolation rows) under its config hash. A run
-writes all its rows in one step, so one policy row stands for every model's; and a cell run with
-``--stage all`` writes its extrapolation rows in that same step (a cell whose policy rows came from
-a ``--stage policy`` run alone counts as recorded too).
+disk) the committed rows are what is left. A cell counts as recorded when the runs table holds its
+whole policy record under its config hash (with ``--stage extrapolation``: its extrapolation record):
+each of its PPO models' (BC: its policy's) :data:`POLICY_METRICS`, or the :data:`EXTRAPOLATION_METRICS`.
+A run writes all its rows in one step, so a cell with fewer rows was cut from the table by hand and
+runs again; a cell run with ``--stage all`` writes its extrapolation rows in that same step (a cell
+whose policy rows came from a ``--stage policy`` run alone counts as recorded too).
 
 Rows made in another session are only comparable with new ones when both came from the same demo
 sets. So the demo set behind every cell is checked first against the demonstrator rows of the
@@ -27,16 +28,37 @@ from genil.pipeline.demos import demos_key
 from genil.pipeline.rows import run_identity
 from genil.pipeline.run_spec import RunContext
 
+POLICY_METRICS = ("return_mean", "return_std", "normalized_score", "episode_length_mean")
+EXTRAPOLATION_METRICS = ("spearman", "kendall", "pearson", "partial_spearman_length")
+"""Rows every run of a stage writes (a policy stage: per PPO model); a cell missing one of them is not recorded."""
+
+
+def _expected(run: RunContext, stage: str, models: int) -> set[tuple[int, str]]:
+    """The (trial, metric) rows a complete record of ``run``'s ``stage`` holds; ``models``: its PPO models (BC: 1)."""
+    if stage == "extrapolation":
+        return {(0, metric) for metric in EXTRAPOLATION_METRICS}
+    return {(trial, metric) for trial in range(models) for metric in POLICY_METRICS}
+
 
 def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> list[bool]:
-    """Per cell of ``runs`` (resolved): whether its rows for ``stage`` are in ``results_dir``'s tables
-    (see the module docstring)."""
+    """Per cell of ``runs`` (resolved): whether its whole record for ``stage`` is in ``results_dir``'s tables
+    (see the module docstring). A cell's models are ``policy.n_models``, or as many as its method's other cells
+    on that task have when fewer (BC evaluates its one policy)."""
     if not runs:
         return []
     table = read_table(table_path(results_dir, runs[0].spec.preset), RUN_COLUMNS)
-    rows = table[table["stage"] == ("extrapolation" if stage == "extrapolation" else "policy")]
-    recorded = set(zip(*(rows[c] for c in RUN_IDENTITY), strict=True))
-    return [tuple(run_identity(run.spec, run.key)[c] for c in RUN_IDENTITY) in recorded for run in runs]
+    wanted = "extrapolation" if stage == "extrapolation" else "policy"
+    rows = table[table["stage"] == wanted]
+    held: dict[tuple, set[tuple[int, str]]] = {}
+    for row in rows.itertuples(index=False):
+        held.setdefault(tuple(getattr(row, c) for c in RUN_IDENTITY), set()).add((int(row.trial), row.metric))
+    most = rows.groupby(["task", "method"])["trial"].max().to_dict() if len(rows) else {}
+    complete = []
+    for run in runs:
+        identity = run_identity(run.spec, run.key)
+        models = min(run.config.policy.n_models, int(most.get((run.spec.task, run.spec.method), 0)) + 1)
+        complete.append(_expected(run, wanted, models) <= held.get(tuple(identity[c] for c in RUN_IDENTITY), set()))
+    return complete
 
 
 def check_demo_sets_match(runs: Sequence[RunContext], demo_sets: Sequence, results_dir: Path) -> None:
