@@ -433,6 +433,7 @@ def test_sigkill_to_the_grid_process_leaves_none_of_its_processes(tmp_path):
     script = tmp_path / "pool.py"
     script.write_text(WORKER_POOL_SCRIPT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    workers, helpers = [], []
     try:
         workers = [int(pid) for pid in parent.stdout.readline().split()]
         helpers = _children(parent.pid)  # the forkserver and the resource tracker
@@ -443,7 +444,7 @@ def test_sigkill_to_the_grid_process_leaves_none_of_its_processes(tmp_path):
         while time.time() < deadline and any(_running(pid) for pid in workers + helpers):
             time.sleep(0.2)
         assert not [pid for pid in workers + helpers if _running(pid)], "a process of the grid outlived it"
-    finally:
-        for pid in [parent.pid, *_children(parent.pid)]:
+    finally:  # whatever outlived the grid process (a failing run) is ended here, not left behind
+        for pid in [parent.pid, *_children(parent.pid), *workers, *helpers]:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
