@@ -98,10 +98,8 @@ def cmd_grid(args: argparse.Namespace) -> int:
         from genil.pipeline.grid import grid_worker
         from genil.pipeline.launcher import Launch, launch_workers
 
-        launch = Launch(args.launcher, args.workers, args.launch_dir or args.cache_dir / "submitit",
-                        args.slurm_partition, args.slurm_time, args.torch_threads)
-        counts = launch_workers(grid_worker, (specs, options, args.storage, args.study_name, args.heartbeat), launch,
-                                make_log(quiet=False))
+        counts = launch_workers(grid_worker, (specs, options, args.storage, args.study_name, args.heartbeat),
+                                Launch.from_args(args), make_log(quiet=False))
         if counts is not None:
             print(f"{len(counts)} workers ran {sum(counts)} of {len(specs)} cells of study {args.study_name!r} "
                   f"({', '.join(map(str, counts))})")

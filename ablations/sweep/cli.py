@@ -112,11 +112,11 @@ def launch(args: argparse.Namespace, argv: Sequence[str]) -> int:
         raise GenilError("--launcher slurm: workers on other machines need a shared --storage (postgresql://...)")
     storage = args.storage or default_storage(args.results_dir, args.preset)
     worker = [*worker_argv(argv), "--storage", storage] if args.storage is None else worker_argv(argv)
-    folder = args.launch_dir or Path(args.cache_dir) / "submitit"
-    codes = launch_workers(sweep_worker, (worker,), Launch(args.launcher, args.workers, folder, args.slurm_partition,
-                                                            args.slurm_time, args.torch_threads), make_log(quiet=False))
+    launch = Launch.from_args(args)
+    codes = launch_workers(sweep_worker, (worker,), launch, make_log(quiet=False))
     if codes is not None and any(codes):
-        raise GenilError(f"{sum(1 for c in codes if c)} of {len(codes)} sweep workers failed; their logs are in {folder}")
+        raise GenilError(f"{sum(1 for c in codes if c)} of {len(codes)} sweep workers failed; their logs are in "
+                         f"{launch.folder}")
     return 0
 
 

@@ -7,8 +7,9 @@ not where). Rows of one cell made over several sessions must therefore come from
 key, where every command finds them as if trained there. A restore never replaces a different cached set:
 it names both files and stops. It checks every archived set against the demonstrator rows of its key
 (``demonstrators.parquet`` beside the archive: each trajectory's length and true return) before it writes
-any, so an edited archive is refused; ``demos archive`` records those rows when they are missing. Only the demo set travels (what fitting, the extrapolation stage and the
-normalised score read); the demonstrator's PPO checkpoints stay in the cache that trained them.
+any, so an edited archive is refused; ``demos archive`` records those rows when they are missing. Only
+the demo set travels (what fitting, the extrapolation stage and the normalised score read); the
+demonstrator's PPO checkpoints stay in the cache that trained them.
 """
 
 from __future__ import annotations

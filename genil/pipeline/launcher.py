@@ -1,7 +1,7 @@
 """Workers on a scheduler: N copies of one worker function submitted as a job array through ``submitit``.
 
 ``python -m genil grid ... --storage URL --launcher slurm --workers N`` submits N grid workers as one SLURM job
-array (``--slurm-partition``, ``--slurm-time`` minutes, ``--cpus-per-worker``); each pulls cells from the study on
+array (``--slurm-partition``, ``--slurm-time`` minutes, ``--torch-threads`` CPUs each); each pulls cells from the study on
 ``URL`` until none is left, exactly as a worker started by hand does (:func:`genil.pipeline.grid.run_grid_distributed`).
 ``--launcher local`` takes the same submission path with submitit's local executor (the workers are subprocesses of
 this machine) and waits for them; ``slurm`` prints the array's job id and returns, and the jobs run on. The
@@ -11,6 +11,7 @@ on a filesystem the compute nodes share, as must the cache and the results direc
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,13 @@ class Launch:
         if self.launcher == "slurm" and not self.partition:
             raise GenilError("--launcher slurm needs --slurm-partition NAME (the partition the workers queue on)")
 
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> Launch:
+        """The launch the flags of :func:`genil.configuration.arguments.add_launcher` ask for (``--launch-dir``
+        defaults to ``<cache>/submitit``; a worker gets ``--torch-threads`` CPUs)."""
+        folder = args.launch_dir or Path(args.cache_dir) / "submitit"
+        return cls(args.launcher, args.workers, folder, args.slurm_partition, args.slurm_time, args.torch_threads)
+
 
 def _executor(launch: Launch):
     try:
@@ -56,7 +64,8 @@ def _executor(launch: Launch):
 def launch_workers(worker: Callable[..., int], arguments: Sequence[Any], launch: Launch,
                    log: Callable[[str], Any]) -> list[int] | None:
     """Submit ``launch.workers`` calls ``worker(*arguments)`` as one job array; the local launcher waits and returns
-    each worker's count of cells run, the SLURM launcher returns None once the array is queued."""
+    each worker's result (a grid worker: the cells it ran; a sweep worker: its exit status), the SLURM launcher
+    returns None once the array is queued."""
     executor = _executor(launch)
     jobs = executor.map_array(worker, *[[argument] * launch.workers for argument in arguments])
     ids = ", ".join(str(job.job_id) for job in jobs)

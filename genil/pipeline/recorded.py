@@ -33,8 +33,8 @@ EXTRAPOLATION_METRICS = ("spearman", "kendall", "pearson", "partial_spearman_len
 """Rows every run of a stage writes (a policy stage: per PPO model); a cell missing one of them is not recorded."""
 
 
-def _expected(run: RunContext, stage: str, models: int) -> set[tuple[int, str]]:
-    """The (trial, metric) rows a complete record of ``run``'s ``stage`` holds; ``models``: its PPO models (BC: 1)."""
+def _expected(stage: str, models: int) -> set[tuple[int, str]]:
+    """The (trial, metric) rows a complete record of a cell's ``stage`` holds; ``models``: its PPO models (BC: 1)."""
     if stage == "extrapolation":
         return {(0, metric) for metric in EXTRAPOLATION_METRICS}
     return {(trial, metric) for trial in range(models) for metric in POLICY_METRICS}
@@ -57,7 +57,7 @@ def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> 
     for run in runs:
         identity = run_identity(run.spec, run.key)
         models = min(run.config.policy.n_models, int(most.get((run.spec.task, run.spec.method), 0)) + 1)
-        complete.append(_expected(run, wanted, models) <= held.get(tuple(identity[c] for c in RUN_IDENTITY), set()))
+        complete.append(_expected(wanted, models) <= held.get(tuple(identity[c] for c in RUN_IDENTITY), set()))
     return complete
 
 
