@@ -72,7 +72,8 @@ def test_a_plan_that_is_a_directory_or_not_utf8_is_one_error(tmp_path, capsys):
 
 
 def test_the_committed_plans_load():
-    for path in ("results/small/analysis.toml", "results/confirmatory/small/analysis.toml"):
+    for path in ("results/small/analysis.toml", "results/confirmatory/small/analysis.toml",
+                 "results/confirmatory2/small/analysis.toml"):
         assert load_plan(ROOT / path).report.startswith("analysis_")
 
 

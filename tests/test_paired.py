@@ -290,7 +290,7 @@ def test_a_plan_tests_the_good_demo_one_sample_and_a_variant_paired(tmp_path):
 
 
 @pytest.mark.parametrize(("comparison", "message"), [
-    ('against = "good_demo"\nmetrics = ["spearman"]', "the good demo is compared on ['normalized_score', 'return_mean'] only"),
+    ('against = "good_demo"\nmetrics = ["spearman"]', "the good demo is compared on ['normalized_score', 'return_mean', 'calibrated_score'] only"),
     ('against = "good_demo"\nvariant = "x=1"\nmetrics = ["normalized_score"]', "the good demo has no variants"),
     ('against = "genil"\nmetrics = ["normalized_score"]', "or its rows of another variant"),
 ])

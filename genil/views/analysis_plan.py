@@ -41,10 +41,11 @@ from genil.infra.results import read_table, table_path
 from genil.infra.store import write_text
 from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
 from genil.views.reports import arm_name, comparison_rows, describe_unit, models_text, provenance, unit_means
+from genil.views.task_scale import CALIBRATED, SOURCE, calibrate, reading_notes, task_scales
 
 PLAN_FILE = "analysis.toml"
 GOOD_DEMO = "good_demo"
-GOOD_DEMO_METRICS = ("normalized_score", "return_mean")
+GOOD_DEMO_METRICS = ("normalized_score", "return_mean", CALIBRATED)
 """The metrics on which a method is compared with its demonstrators' good demos."""
 DEMONSTRATORS_TABLE = "demonstrators.parquet"  # written by `python -m genil demos` (genil.pipeline.demonstrators)
 TESTS = ("paired-t",)
@@ -280,25 +281,35 @@ def _arms(plan: AnalysisPlan, comparison: Comparison, metric: str, results_dir: 
     method, at the good demo's value on its demonstrator); notes on what was left out."""
     against = plan.method if comparison.against == GOOD_DEMO else comparison.against
     # A planned task where an arm has no rows yet is left out like an incomplete one.
-    chosen, common, notes = comparison_rows(results_dir, plan.preset, plan.method, against, metric, tasks=plan.tasks,
+    chosen, common, notes = comparison_rows(results_dir, plan.preset, plan.method, against,
+                                            SOURCE if metric == CALIBRATED else metric, tasks=plan.tasks,
                                             demonstrators=dict(plan.demonstrators), variant_b=comparison.variant)
     notes = [n for n in notes if not n.startswith("skipped")]
     notes += [f"{task} left out until its cells are complete: no rows of both `{plan.method}` and `{comparison.arm}`"
               for task in plan.tasks if task not in common]
-    if comparison.against != GOOD_DEMO:
-        return chosen, notes
+    if comparison.against == GOOD_DEMO:
+        chosen = pd.concat([chosen, _good_demo_rows(chosen, metric, results_dir, plan.preset)], ignore_index=True)
+    if metric == CALIBRATED:
+        chosen = calibrate(chosen, task_scales(results_dir, plan.preset,
+                                               {t: plan.demonstrators_of(t) for t in common}))
+    return chosen, notes
+
+
+def _good_demo_rows(chosen: pd.DataFrame, metric: str, results_dir: Path, preset: str) -> pd.DataFrame:
+    """One row per row of ``chosen`` (the method's), at its demonstrator's good demo: 1 on ``normalized_score``,
+    else the good demo's true return from the demonstrators table."""
     good = chosen.assign(method=GOOD_DEMO, config_hash=GOOD_DEMO, value=1.0)
-    if metric == "return_mean":
-        recorded = read_table(table_path(results_dir, plan.preset, DEMONSTRATORS_TABLE),
-                              ("task", "demonstrator", "role", "true_return"))
-        recorded = recorded[recorded["role"] == "good"].set_index(["task", "demonstrator"])["true_return"]
-        pairs = list(zip(good["task"], good["demonstrator"].astype(int), strict=True))
-        missing = sorted({f"{t} {d}" for t, d in pairs if (t, d) not in recorded.index})
-        if missing:
-            raise DataError(f"the demonstrators table has no good demo of {', '.join(missing)}; record the "
-                            "demonstrators with `python -m genil demos` into this results folder")
-        good = good.assign(value=[float(recorded.loc[pair]) for pair in pairs])
-    return pd.concat([chosen, good], ignore_index=True), notes
+    if metric == "normalized_score":
+        return good
+    recorded = read_table(table_path(results_dir, preset, DEMONSTRATORS_TABLE),
+                          ("task", "demonstrator", "role", "true_return"))
+    recorded = recorded[recorded["role"] == "good"].set_index(["task", "demonstrator"])["true_return"]
+    pairs = list(zip(good["task"], good["demonstrator"].astype(int), strict=True))
+    missing = sorted({f"{t} {d}" for t, d in pairs if (t, d) not in recorded.index})
+    if missing:
+        raise DataError(f"the demonstrators table has no good demo of {', '.join(missing)}; record the "
+                        "demonstrators with `python -m genil demos` into this results folder")
+    return good.assign(value=[float(recorded.loc[pair]) for pair in pairs])
 
 
 def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, list[str], list[pd.DataFrame]]:
@@ -354,7 +365,8 @@ def write_plan_report(plan: AnalysisPlan, results_dir: Path) -> str:
         f"- made from: `{table_path(results_dir, plan.preset)}`; {provenance(rows)}; a run's value is the mean over "
         f"its {models_text(*used)} evaluated policies",
         f"- unit: {describe_unit('demonstrator')}; " + METHOD_NOTE.format(min_demonstrators=plan.min_demonstrators),
-        *[f"- {note}" for note in notes],
+        *[f"- {note}" for note in [*reading_notes(results_dir, plan.preset, plan.method, rows,
+                                                    {t: plan.demonstrators_of(t) for t in plan.tasks}), *notes]],
         "",
         primary_table(shown, plan.method, "other", first=["against", "metric"]),
         MIXED_NOTE,
