@@ -39,7 +39,11 @@ __all__ = ["DEFAULT_RESULTS", "build_parser", "default_cache", "guarded", "main"
 def _common(parser: argparse.ArgumentParser) -> None:
     add_run_options(parser)
     add_device(parser)
-    add_overrides(parser)
+    add_overrides(parser, help=OVERRIDE_HELP)
+
+
+OVERRIDE_HELP = ("override one config field, e.g. --set genetic.crossover_step=5 (repeatable); "
+                 "`python -m genil config --preset P --task T` lists every field")
 
 
 def _view(parser: argparse.ArgumentParser) -> None:
@@ -55,12 +59,30 @@ def _unit(parser: argparse.ArgumentParser) -> None:
                              "(demonstrator, seed) run, treating seeds as independent (the old seed-level analysis)")
 
 
+def _policy_on_cpu(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy-on-cpu", action="store_true",
+                        help="on the CPU, `--stage all` runs Atari's extrapolation stage only above the smoke preset "
+                             "(its CNN PPO is hours per policy there); this runs its policy stage on the CPU anyway")
+
+
 def _grid_options(args: argparse.Namespace):
     from genil.pipeline.grid import GridOptions
 
     return GridOptions(stage=args.stage, results_dir=args.results_dir, cache_dir=args.cache_dir,
                        torch_threads=args.torch_threads, command=shlex.join(sys.argv), quiet=args.quiet,
-                       skip_recorded=getattr(args, "skip_recorded", False))
+                       skip_recorded=getattr(args, "skip_recorded", False), policy_on_cpu=args.policy_on_cpu)
+
+
+def _checked_options(args: argparse.Namespace, specs):
+    """The grid's options; the one line on cells whose policy stage needs a GPU this machine lacks."""
+    from genil.infra.devices import selected_device
+    from genil.pipeline.grid import gpu_notice
+
+    options = _grid_options(args)
+    notice = gpu_notice(specs, options, selected_device())
+    if notice:
+        print(notice, file=sys.stderr)
+    return options
 
 
 def _summarise_results(results) -> None:
@@ -77,7 +99,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     demo_seeds = None if args.demo_seed is None else [args.demo_seed]
     specs = expand([args.task], [args.method], [args.seed], args.preset, args.overrides,
                    args.variant, demo_seeds, args.demos)
-    _summarise_results(run_grid(specs, _grid_options(args)))
+    _summarise_results(run_grid(specs, _checked_options(args, specs)))
     return 0
 
 
@@ -86,7 +108,7 @@ def cmd_grid(args: argparse.Namespace) -> int:
 
     specs = expand(args.tasks, args.methods, args.seeds, args.preset, args.overrides,
                    args.variant, args.demo_seeds, args.demos)
-    options = _grid_options(args)
+    options = _checked_options(args, specs)
     if args.storage and args.skip_recorded:
         raise GenilError("--skip-recorded is for a local grid; a study on --storage already skips its finished cells "
                          "(drop one of the two)")
@@ -200,6 +222,7 @@ def _add_run(sub) -> None:
     run.add_argument("--demo-seed", type=DEMONSTRATOR_SEED, default=None,
                      help="demonstrator seed (default: seed mod demos.n_demonstrators)")
     add_stage(run, "extrapolation")
+    _policy_on_cpu(run)
     run.add_argument("--variant", default=None, help="label for the rows (default: 'default', or the changes the "
                      "method reads, as parsed: one label per configuration)")
     run.add_argument("--demos", default=None, metavar="NAME", help="learn from imported demo set NAME (see `demos import`)")
@@ -216,6 +239,7 @@ def _add_grid(sub) -> None:
                       help="cross these demonstrator seeds with --seeds (default: seed s uses demonstrator "
                            "s mod demos.n_demonstrators)")
     add_stage(grid, "all")
+    _policy_on_cpu(grid)
     grid.add_argument("--jobs", type=whole_number("--jobs", 1, 1024), default=1, help="local worker processes (default: 1)")
     grid.add_argument("--storage", default=None,
                       help="Optuna storage shared by many workers (sqlite:///grid.db, postgresql://..., journal:path)")
@@ -265,6 +289,22 @@ def _add_plan(sub) -> None:
     plan.set_defaults(func=cmd_plan)
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from genil.configuration.config import resolve_config
+    from genil.configuration.listing import config_table
+
+    print(config_table(resolve_config(args.preset, args.task, args.overrides)))
+    return 0
+
+
+def _add_config(sub) -> None:
+    config = sub.add_parser("config", help="every config field of a preset on a task: type, default, preset value, meaning")
+    add_tasks(config, "--task", required=True)
+    add_preset(config)
+    add_overrides(config, help="show the config with this field changed, e.g. --set genetic.crossover_step=5 (repeatable)")
+    config.set_defaults(func=cmd_config)
+
+
 def _add_db(sub) -> None:
     database = sub.add_parser("db", help="a local PostgreSQL server (pgserver) to try many workers on one machine")
     database.add_argument("action", choices=("start", "stop"), help="start the server (printing its URL) or stop it")
@@ -283,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_leaderboard(sub)
     _add_compare(sub)
     _add_plan(sub)
+    _add_config(sub)
     _add_db(sub)
     return parser
 

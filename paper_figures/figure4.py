@@ -2,11 +2,12 @@
 
 Reads the ablation rows of variant ``genetic.crossover_step=K`` (written by
 ``python -m ablations.crossover_size``, whose :func:`~ablations.crossover_size.per_seed`
-summarises them). Per task: the mean over seeds of
-each seed's mean true return (over its PPO models), with a ± 1 sd band across
-seeds (the paper's "trials"); on the right axis the mean over seeds of the
-within-seed sample std across PPO models (the paper's "five models of each
-trial"); with one model per seed it is undefined and the right axis is not drawn.
+summarises them). Per task: the mean over runs (one per demonstrator and seed) of
+each run's mean true return (over its PPO models), with a ± 1 sd band across
+runs (the paper's "trials"); on the right axis the mean over runs of the
+within-run sample std across PPO models (the paper's "five models of each
+trial"); with one model per run it is undefined and the right axis is not drawn. The title names the
+runs per step as demonstrators × seeds.
 """
 
 from __future__ import annotations
@@ -26,10 +27,10 @@ from paper_figures import style
 
 
 def task_figure(mine: pd.DataFrame, task: str, preset: str) -> plt.Figure:
-    """One task's figure from its :func:`per_seed` rows; the right (within-seed std) axis only where defined."""
+    """One task's figure from its :func:`per_seed` rows; the right (within-run std) axis only where defined."""
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     sns.lineplot(mine, x="step", y="mean_return", errorbar="sd", marker="o", color=style.RETURN_COLOR, ax=ax,
-                 label="mean return (± sd across seeds)", legend=False)
+                 label="mean return (± sd across runs)", legend=False)
     ax.set_xscale("log")
     ax.xaxis.set_major_locator(FixedLocator(sorted(mine["step"].unique())))
     ax.xaxis.set_minor_locator(NullLocator())
@@ -38,20 +39,23 @@ def task_figure(mine: pd.DataFrame, task: str, preset: str) -> plt.Figure:
     ax.set_ylabel("true return", color=style.RETURN_COLOR)
     handles = ax.get_legend_handles_labels()[0]
     legend_ax = ax
-    if mine["model_std"].notna().any():  # one PPO model per seed has no within-seed std: no empty axis
+    if mine["model_std"].notna().any():  # one PPO model per run has no within-run std: no empty axis
         right = ax.twinx()
         sns.lineplot(mine, x="step", y="model_std", errorbar=None, marker="s", color=style.SPREAD_COLOR, ax=right,
-                     label="mean within-seed std across models", legend=False)
+                     label="mean within-run std across models", legend=False)
         right.set_ylabel("std across PPO models", color=style.SPREAD_COLOR)
         right.grid(False)
         handles += right.get_legend_handles_labels()[0]
         legend_ax = right
     legend_ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncols=2, fontsize=7,
                      frameon=False)
-    seeds = mine["seed"].nunique()
+    per_step = mine.groupby("step")
+    demonstrators = "/".join(str(n) for n in sorted(per_step["demonstrator"].nunique().unique()))
+    seeds = "/".join(str(n) for n in sorted(per_step["seed"].nunique().unique()))
     models = "/".join(str(n) for n in sorted(mine["n_models"].unique()))
     ax.set_title(f"Figure 4: {style.task_label(task)}, {style.method_label(METHOD)} (preset {preset})\n"
-                 f"{seeds} seed(s) × {models} PPO model(s) per step", fontsize=9)
+                 f"runs per step: {demonstrators} demonstrator(s) × {seeds} seed(s), {models} PPO model(s) each",
+                 fontsize=9)
     return fig
 
 

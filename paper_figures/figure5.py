@@ -1,4 +1,4 @@
-"""Figure 5: over-optimisation curves of PPO on each learned reward, from ``ppo_curves.parquet``.
+"""Figure 5: over-optimisation curves of PPO on each learned reward, from the curve tables (``ppo_curves.parquet``, joined to runs through ``ppo_curve_runs.parquet``).
 
 One figure per task, two panels over env steps, one line per method:
 
@@ -33,7 +33,8 @@ from matplotlib.ticker import FuncFormatter
 from genil.estimators.nested import t_interval
 from genil.infra.errors import DataError
 from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_IDENTITY, read_table, table_path
-from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
+from genil.pipeline.curves import CURVES_FILE
+from genil.pipeline.curves import load_curves as stored_curves
 from genil.views.reports import order_methods, order_tasks, select, unit_columns
 from paper_figures import style
 
@@ -53,10 +54,10 @@ def per_demonstrator(data: pd.DataFrame) -> pd.DataFrame:
 def load_curves(results_dir: Path, preset: str, *, tasks: Sequence[str] | None = None,
                 methods: Sequence[str] | None = None) -> pd.DataFrame:
     """The default-variant curve rows of a preset, filtered; DataError when there are none."""
-    path = table_path(results_dir, preset, CURVES_FILE)
-    if not path.is_file():
+    curves = stored_curves(results_dir, preset)
+    if curves.empty:
+        path = table_path(results_dir, preset, CURVES_FILE)
         raise DataError(f"no PPO curves for preset {preset!r} (expected {path}); run the policy stage first")
-    curves = read_table(path, CURVE_COLUMNS)
     curves = curves[curves["variant"] == "default"]
     return select(curves, what=f"PPO curves of preset {preset!r}", tasks=tasks, methods=methods)
 
@@ -103,7 +104,7 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
         mine = data[data["task"] == task]
         order = order_methods(mine["method"])
         palette = dict(zip(order, style.PALETTE, strict=False))
-        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8), sharex=True)
+        fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.2), sharex=True)
         line = dict(x="env_step", hue="method", hue_order=order, palette=palette, errorbar=demonstrator_interval)
         sns.lineplot(mine, y="true_return", ax=left, **line)
         learned = mine.dropna(subset=["learned_norm"])
@@ -114,7 +115,7 @@ def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] 
         right.set_yscale("symlog", linthresh=1.0)
         right.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
         left.set_ylabel("true return of training episodes")
-        right.set_ylabel("learned return, (L − L_bad) / (L_good − L_bad)")
+        right.set_ylabel("learned return\n(L − L_bad) / (L_good − L_bad)")
         for ax in (left, right):
             ax.set_xlabel("env steps")
         if left.get_legend() is not None:

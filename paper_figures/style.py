@@ -35,7 +35,7 @@ PROBE_STYLES = {
 RETURN_COLOR = PALETTE[0]
 """Figure 4: mean return and its band (blue, as in the paper)."""
 SPREAD_COLOR = PALETTE[3]
-"""Figure 4: within-seed std across PPO models (red, as in the paper)."""
+"""Figure 4: within-run std across PPO models (red, as in the paper)."""
 
 
 def method_label(method: str) -> str:

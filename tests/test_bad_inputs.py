@@ -353,6 +353,12 @@ BAD_INPUTS = [
     # Data that was lost (now refused, nothing overwritten):
     BadInput("runs.csv present but runs.parquet missing", r"runs\.parquet is missing but its CSV view runs\.csv is there",
              cli=TREX, setup=lambda store: _runs(store).unlink()),
+    BadInput("parameters.csv present but parameters.parquet missing", r"parameters\.parquet is missing but its CSV view "
+             r"parameters\.csv is there", cli=[*RUN, "--set", "genetic.n_offspring=24"],
+             setup=lambda store: _runs(store).with_name("parameters.csv").write_text("preset,task\n")),
+    BadInput("a fractional demonstrator in runs.parquet", r"column\(s\) \['demonstrator'\] must hold whole numbers, found "
+             r"e\.g\. \{'demonstrator': \[0\.5\]\}", cli=["leaderboard", "--preset", "smoke"],
+             setup=_rewrite_table(lambda t: t.assign(demonstrator=t["demonstrator"].astype(float).where(t.index > 0, 0.5)))),
 ]
 
 

@@ -145,3 +145,28 @@ def test_db_start_refuses_a_bad_name_or_dir_before_any_server_starts(argv, expec
     assert main(["db", "start", *(argv if "--dir" in argv else ["--dir", str(tmp_path / "pg"), *argv])]) == 2
     err = capsys.readouterr().err
     assert expected in err and err.count("\n") == 1 and not started
+
+
+def _leaves(data: dict, prefix: str = "") -> dict:
+    """``section.field -> value`` of every leaf of a config dict, walked independently of the listing."""
+    out = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        out.update(_leaves(value, key) if isinstance(value, dict) else {key: value})
+    return out
+
+
+def test_config_lists_every_field_with_its_type_default_and_the_presets_value(capsys):
+    from genil.configuration.config import resolve_config, to_dict
+
+    assert main(["config", "--preset", "small", "--task", "hopper", "--set", "genetic.crossover_step=3"]) == 0
+    out = capsys.readouterr().out
+    listed = {line.split(" | ")[0].strip("| `"): line.split(" | ") for line in out.splitlines() if line.startswith("| `")}
+    config = to_dict(resolve_config("small", "hopper", ["genetic.crossover_step=3"]))
+    fields = {k: v for k, v in _leaves(config).items() if k not in ("preset", "task")}
+    assert set(listed) == set(fields)
+    assert listed["policy.ppo.n_steps"][1:4] == ["an integer >= 2 (a rollout needs more than one step)", "`2048`", "`512` *"]
+    assert listed["genetic.crossover_step"][2:4] == ["`9`", "`3` *"]
+    assert listed["demos.updates"][4].startswith("the paper's 1M steps are 488 updates")  # the field's own comment
+    helped = subprocess.run([sys.executable, "-m", "genil", "run", "--help"], capture_output=True, text=True, check=True)
+    assert "`python -m genil config --preset P --task T` lists every field" in " ".join(helped.stdout.split())

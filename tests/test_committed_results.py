@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 from genil.cli import main as genil_main
+from genil.pipeline.curves import load_curves
 from genil.pipeline.demonstrators import room_ratio
 from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
@@ -162,7 +163,7 @@ def test_every_demonstrator_has_room_above_its_good_demo():
 
 def test_every_ppo_model_has_its_training_curve():
     runs = pd.read_parquet(ROOT / "results" / PRESET / "runs.parquet")
-    curves = pd.read_parquet(ROOT / "results" / PRESET / "ppo_curves.parquet")
+    curves = load_curves(ROOT / "results", PRESET)
     ppo = runs[(runs["stage"] == "policy") & (runs["metric"] == "return_mean") & (runs["method"] != "bc")]
     models = set(zip(ppo["task"], ppo["method"], ppo["variant"], ppo["demonstrator"], ppo["seed"], ppo["trial"],
                      strict=True))

@@ -18,6 +18,7 @@ from test_committed_results import assert_readme_quotes_table1, assert_view_rege
 from genil.cli import main as genil_main
 from genil.core.data import DemoSet
 from genil.pipeline import demonstrators
+from genil.pipeline.curves import load_curves
 from genil.pipeline.demo_archive import archive_dir
 from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
@@ -117,7 +118,7 @@ def test_the_crossover_ablation_has_every_step_on_every_planned_halfcheetah_demo
 
 
 def test_every_ppo_model_of_the_confirmatory_run_has_its_training_curve(runs):
-    curves = pd.read_parquet(RESULTS / PRESET / "ppo_curves.parquet")
+    curves = load_curves(RESULTS, PRESET)
     ppo = runs[(runs["stage"] == "policy") & (runs["metric"] == "return_mean") & (runs["method"] != "bc")]
     models = set(zip(ppo["task"], ppo["method"], ppo["demonstrator"], ppo["seed"], ppo["trial"], strict=True))
     curved = set(zip(curves["task"], curves["method"], curves["demonstrator"], curves["seed"], curves["model"],
@@ -138,7 +139,7 @@ def regenerated(tmp_path_factory):
     work = tmp_path_factory.mktemp("confirmatory")
     for name in ("confirmatory", "supplementary"):
         shutil.copytree(ROOT / "results" / name / PRESET, work / "results" / name / PRESET,
-                        ignore=shutil.ignore_patterns("ppo_curves.*", "demo_sets"))
+                        ignore=shutil.ignore_patterns("ppo_curve*", "demo_sets"))
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(work)
         common = ["--preset", PRESET, "--results-dir", "results/confirmatory"]

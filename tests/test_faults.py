@@ -308,3 +308,26 @@ def test_an_error_after_a_mujoco_env_was_built_is_one_line(tmp_path, capfd):
     code = main(["demos", "import", "--task", TASK, "--from", str(folder), "--name", "x", "--cache-dir", str(tmp_path)])
     err = capfd.readouterr().err
     assert code == 2 and err.count("\n") == 1 and err.startswith(f"error: {name} has actions of shape (2,)"), err
+
+
+def test_a_full_disk_while_a_report_is_written_leaves_its_markdown_and_csv_as_they_were(tmp_path, monkeypatch):
+    """A report's two files move into place together: the second one failing to write leaves the first untouched."""
+    from genil.infra.errors import GenilError
+    from genil.infra.store import write_texts
+
+    report, numbers = tmp_path / "analysis_x.md", tmp_path / "analysis_x.csv"
+    report.write_text("old report\n")
+    numbers.write_text("old,numbers\n")
+    write = Path.write_text
+
+    def full(path, text, *args, **kwargs):
+        if path.suffix == ".csv":
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write(path, text, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(GenilError, match="cannot write .*analysis_x.csv: No space left on device"):
+        write_texts({report: "new report\n", numbers: "new,numbers\n"})
+    monkeypatch.undo()
+    assert (report.read_text(), numbers.read_text()) == ("old report\n", "old,numbers\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["analysis_x.csv", "analysis_x.md"]

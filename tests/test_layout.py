@@ -84,6 +84,21 @@ def test_no_module_is_over_400_lines():
     assert not long, f"split these modules (one job each): {long}"
 
 
+MAX_TRACKED_BYTES = 5 * 2**20
+
+
+def test_no_tracked_file_is_over_5_mb():
+    """A clone stays light: big tables are stored once (curves by content key), demo sets in parts."""
+    listed = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=False)
+    if listed.returncode != 0:
+        pytest.skip(f"not a git checkout ({listed.stderr.decode().strip()}); the tracked files are unknown")
+    sizes = {name: (ROOT / name).stat().st_size for name in listed.stdout.decode().split("\0")
+             if name and (ROOT / name).is_file()}
+    assert sizes, "git lists no file"
+    big = {name: size for name, size in sizes.items() if size > MAX_TRACKED_BYTES}
+    assert not big, f"tracked files over 5 MB: {big}"
+
+
 def _long_functions(path: Path) -> dict[str, int]:
     """Function name -> its length in lines (decorators to last line), for each function of ``path`` over the limit."""
     return {node.name: length

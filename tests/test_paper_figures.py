@@ -176,7 +176,8 @@ def test_figure4_draws_the_within_seed_std_axis_only_with_several_models(smoke_r
     assert (single["n_models"] == 1).all() and single["model_std"].isna().all()
     fig = figure4.task_figure(single, "halfcheetah", "smoke")
     assert len(fig.axes) == 1
-    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["mean return (± sd across seeds)"]
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["mean return (± sd across runs)"]
+    assert "runs per step: 2 demonstrator(s) × " in fig.axes[0].get_title()
     assert np.isfinite(fig.axes[0].get_lines()[0].get_ydata()).all()
     plt.close(fig)
     assert [p.suffix for p in figure4.draw(tmp_path, "smoke", tmp_path / "out")] == [".png", ".pdf"]
@@ -218,7 +219,7 @@ def _synthetic_curves(results_dir: Path) -> None:
     import pandas as pd
 
     from genil.infra.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, table_path, upsert
-    from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE
+    from genil.pipeline.curves import record_curves
 
     curves, points = [], []
     for method, slope in (("genil", 100.0), ("trex", -50.0)):
@@ -235,7 +236,7 @@ def _synthetic_curves(results_dir: Path) -> None:
             points += [{**run, "role": role, "checkpoint": c, "episode": 0, "length": 50, "true_return": 0.0,
                         "predicted_return": value, "true_norm": 1.0, "predicted_norm": 1.0}
                        for role, c, value in (("bad", 1, 0.0), ("good", 2, 10.0))]
-    upsert(table_path(results_dir, "small", CURVES_FILE), pd.DataFrame(curves), CURVE_KEY, CURVE_COLUMNS)
+    record_curves(results_dir, "small", pd.DataFrame(curves))
     upsert(table_path(results_dir, "small", POINTS_FILE), pd.DataFrame(points), POINT_KEY, POINT_COLUMNS)
 
 

@@ -16,10 +16,10 @@ from genil.core.reward.model import RewardModel
 from genil.core.reward.nets import make_reward_net
 from genil.core.tasks import get_task
 from genil.infra.errors import GenilError
-from genil.infra.results import load_points, load_runs, read_table, table_path
+from genil.infra.results import load_points, load_runs
 from genil.infra.seeding import child_seed, derive_seed, make_rng
 from genil.methods.base import LearnedReward, TrueReward
-from genil.pipeline.curves import CURVE_COLUMNS, CURVES_FILE
+from genil.pipeline.curves import load_curves
 from genil.pipeline.demos import demos_dir, load_or_create_demos
 from genil.pipeline.grid import GridOptions, expand, run_grid
 from genil.pipeline.rl import TrainedPolicy, evaluate, train_policy
@@ -310,7 +310,7 @@ def test_probe_rollouts_are_the_same_for_every_method_of_a_seed(halfcheetah_resu
 
 def test_ppo_curves_have_rows_for_every_ppo_model(halfcheetah_results, calibration_results):
     for results_dir, results in (halfcheetah_results, calibration_results):
-        curves = read_table(table_path(results_dir, "smoke", CURVES_FILE), CURVE_COLUMNS)
+        curves = load_curves(results_dir, "smoke")
         assert "bc" not in set(curves["method"]), "BC trains no PPO"
         for result in results.values():
             if result.spec.method == "bc":

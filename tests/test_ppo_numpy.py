@@ -254,3 +254,25 @@ def test_the_backend_is_part_of_the_run_key(tmp_path):
 
     assert preset("smoke", "hopper").policy.ppo.backend == "sb3"  # Hopper's policy stage keeps SB3 (parity report)
     assert key("policy.ppo.backend=numpy") != key("policy.ppo.backend=sb3") == key()
+
+
+CHECKED_SB3 = "2.9"
+"""The SB3 minor version whose private API (``_setup_model``, ``_update_learning_rate``, ``_n_updates``, Adam's state
+layout) the numpy backend was read against; pyproject.toml pins stable-baselines3 to it."""
+
+
+def test_stable_baselines3_is_the_minor_version_the_numpy_backend_was_checked_against():
+    import tomllib
+
+    import stable_baselines3
+
+    root = Path(__file__).resolve().parent.parent
+    dependencies = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
+    pin = next(d for d in dependencies if d.startswith("stable-baselines3"))
+    major, minor = CHECKED_SB3.split(".")
+    assert pin == f"stable-baselines3>={CHECKED_SB3},<{major}.{int(minor) + 1}", pin
+    installed = stable_baselines3.__version__
+    assert installed.split(".")[:2] == [major, minor], (
+        f"stable-baselines3 {installed} is installed, but genil/pipeline/ppo_numpy.py subclasses SB3's private API as "
+        f"of {CHECKED_SB3}: read its calls against {installed}, rerun benchmarks/ppo_parity.py, then move the pin in "
+        "pyproject.toml and CHECKED_SB3 here")

@@ -23,14 +23,15 @@ table intact.
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
 from genil.infra.errors import DataError
 from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED
-from genil.infra.store import atomic_write, locked
+from genil.infra.store import locked, write_all
 
 RUN_COLUMNS = (
     "preset", "task", "method", "variant", "demonstrator", "seed", "trial", "stage", "metric", "value", "config_hash",
@@ -53,6 +54,8 @@ UNIT = ("demonstrator", "seed")
 
 RUNS_FILE = "runs.parquet"
 POINTS_FILE = "extrapolation_points.parquet"
+DEMONSTRATORS_FILE = "demonstrators.parquet"
+"""One row per demo trajectory of every recorded demonstrator, written by ``python -m genil demos``."""
 
 
 def table_path(results_dir: Path, preset: str, name: str = RUNS_FILE) -> Path:
@@ -73,6 +76,8 @@ NUMBER_COLUMNS = frozenset({
     "predicted_norm",
 })
 """Columns that must hold numbers wherever they appear (NaN allowed: e.g. a correlation of constant input)."""
+WHOLE_NUMBER_COLUMNS = frozenset({"demonstrator", "seed", "trial", "checkpoint", "episode", "model"})
+"""Number columns that count or name something: a fraction there (a demonstrator 0.5) is a damaged table."""
 _NOT_IDENTITY = frozenset({"trial", "stage", "metric", "config_hash", "role", "checkpoint", "episode"})
 
 
@@ -94,6 +99,12 @@ def _check_values(frame: pd.DataFrame, columns: Sequence[str], key: Sequence[str
         examples = {c: frame[c].dropna().astype(str).head(2).tolist() for c in wrong}
         raise DataError(f"results table {path}: column(s) {wrong} must hold numbers, found e.g. {examples}; "
                         "restore the table from version control or regenerate it with `python -m genil run`")
+    fractional = {c: frame[c][frame[c].notna() & (frame[c] % 1 != 0)].head(2).tolist() for c in columns
+                  if c in WHOLE_NUMBER_COLUMNS and c in frame.columns and pd.api.types.is_float_dtype(frame[c])}
+    if any(fractional.values()):
+        examples = {c: v for c, v in fractional.items() if v}
+        raise DataError(f"results table {path}: column(s) {sorted(examples)} must hold whole numbers, found e.g. "
+                        f"{examples}; restore the table from version control or regenerate it with `python -m genil run`")
     if key:
         repeated = frame[frame.duplicated(list(key), keep=False)]
         if not repeated.empty:
@@ -171,20 +182,25 @@ def check_one_config(table: pd.DataFrame, rows: pd.DataFrame, key: Sequence[str]
         )
 
 
-def check_results(results_dir: Path, preset: str, run: dict) -> None:
-    """Before any compute: the tables ``run``'s rows go to are readable and would take them (see ``upsert``)."""
+def check_results(results_dir: Path, preset: str, run: dict, others: Sequence[str] = ()) -> None:
+    """Before any compute: the tables ``run``'s rows go to are readable and would take them (see ``upsert``),
+    and so are the parameters table and the ``others`` (file names) it may write too."""
     probe = pd.DataFrame([run])
     for name, key, columns in ((RUNS_FILE, RUN_KEY, RUN_COLUMNS), (POINTS_FILE, POINT_KEY, POINT_COLUMNS)):
         path = table_path(results_dir, preset, name)
         check_one_config(read_table(path, columns, key), probe, key, path)
+    read_parameters(table_path(results_dir, preset, PARAMETERS_FILE))
+    for name in others:
+        _read_whole(table_path(results_dir, preset, name))
 
 
-def upsert(path: Path, rows: pd.DataFrame, key: Sequence[str], columns: Sequence[str]) -> pd.DataFrame:
+def upsert(path: Path, rows: pd.DataFrame, key: Sequence[str], columns: Sequence[str],
+           parquet_options: Mapping[str, Any] | None = None) -> pd.DataFrame:
     """Add ``rows`` to the table at ``path``, replacing rows with the same ``key``.
 
-    Writes ``path`` and a ``.csv`` view beside it, atomically, under a lock.
-    Columns the table has beyond ``columns`` are kept (empty in the new rows).
-    Returns the new table.
+    Writes ``path`` (``parquet_options``: pyarrow's ``write_table`` keywords) and a
+    ``.csv`` view beside it, atomically, under a lock. Columns the table has
+    beyond ``columns`` are kept (empty in the new rows). Returns the new table.
     """
     rows = _fill_hardware(rows.copy(), columns)
     check_columns(rows, columns, "new rows")
@@ -197,8 +213,8 @@ def upsert(path: Path, rows: pd.DataFrame, key: Sequence[str], columns: Sequence
                                                                    ignore_index=True)
         merged = merged.drop_duplicates(subset=list(key), keep="last")
         merged = merged.sort_values(list(key), kind="stable").reset_index(drop=True)
-        atomic_write(path, lambda tmp: merged.to_parquet(tmp, index=False))
-        atomic_write(path.with_suffix(".csv"), lambda tmp: merged.to_csv(tmp, index=False))
+        write_all({path: lambda tmp: merged.to_parquet(tmp, index=False, **(parquet_options or {})),
+                   path.with_suffix(".csv"): lambda tmp: merged.to_csv(tmp, index=False)})
     return merged
 
 
@@ -259,8 +275,8 @@ def upsert_parameters(path: Path, rows: pd.DataFrame) -> pd.DataFrame:
         fields = sorted(c for c in merged.columns if c not in RUN_IDENTITY)
         merged = _typed(merged[[*RUN_IDENTITY, *fields]].sort_values(list(RUN_IDENTITY), kind="stable")
                         .reset_index(drop=True))
-        atomic_write(path, lambda tmp: merged.to_parquet(tmp, index=False))
-        atomic_write(path.with_suffix(".csv"), lambda tmp: merged.to_csv(tmp, index=False))
+        write_all({path: lambda tmp: merged.to_parquet(tmp, index=False),
+                   path.with_suffix(".csv"): lambda tmp: merged.to_csv(tmp, index=False)})
     return merged
 
 

@@ -13,7 +13,7 @@ import json
 import os
 import tempfile
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,24 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     ``path`` is left as it was; a storage failure (e.g. a full disk) is a
     :class:`GenilError` naming the path.
     """
+    with _staged(path, write) as (target, tmp):
+        os.replace(tmp, target)
+    return target
+
+
+def write_all(writes: Mapping[Path, Callable[[Path], None]]) -> None:
+    """:func:`atomic_write` of several files that belong together (a report's Markdown and its CSV): every one is
+    written to its temporary sibling before any is moved into place, so a full disk leaves all of them as they were."""
+    with contextlib.ExitStack() as stack:
+        staged = [stack.enter_context(_staged(path, write)) for path, write in writes.items()]
+        for target, tmp in staged:
+            os.replace(tmp, target)
+
+
+@contextlib.contextmanager
+def _staged(path: Path, write: Callable[[Path], None]) -> Iterator[tuple[Path, Path]]:
+    """``(target, tmp)``: ``write(tmp)`` done into a temporary sibling of ``path`` (its real path), for the caller to
+    move into place; the temporary file is removed on the way out. See :func:`atomic_write`."""
     path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)
     if path.is_dir():
         raise GenilError(f"{path} is a directory, so the file cannot be written there; move it away "
@@ -74,14 +92,13 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
         write(tmp)
         # mkstemp creates 0600; a shared results folder needs the mode any other new file would get.
         os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        yield path, tmp
     except Exception as error:
         if (reason := write_failure(error)) is None:
             raise
         raise cannot_write(path, reason) from None
     finally:
         tmp.unlink(missing_ok=True)
-    return path
 
 
 def write_json(path: Path, data: Any) -> Path:
@@ -92,6 +109,11 @@ def write_json(path: Path, data: Any) -> Path:
 
 def write_text(path: Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def write_texts(files: Mapping[Path, str]) -> None:
+    """Write ``files`` (path -> text) all or none (:func:`write_all`)."""
+    write_all({path: (lambda tmp, text=text: tmp.write_text(text)) for path, text in files.items()})
 
 
 def content_hash(data: Any, length: int = 12) -> str:

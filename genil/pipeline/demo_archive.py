@@ -25,7 +25,7 @@ from genil.core.tasks import TASKS, get_task
 from genil.infra.errors import DataError, unknown_name
 from genil.infra.provenance import code_version
 from genil.infra.store import atomic_write, file_sha256, locked, write_json
-from genil.pipeline.demonstrators import demonstrator_rows, matches_rows
+from genil.pipeline.demonstrators import demonstrator_rows, matches_rows, rows_of
 from genil.pipeline.demonstrators import load as load_demonstrators
 from genil.pipeline.demonstrators import record as record_demonstrators
 from genil.pipeline.demos import demos_dir, demos_key, summarise
@@ -57,7 +57,7 @@ def archive_demos(config: ExperimentConfig, cache_dir: Path, results_dir: Path, 
             raise DataError(f"{target} holds another demo set for {task.name} demonstrator {demonstrator} than the "
                             f"cache's {source}; its rows were made from the archived one: restore it "
                             f"(`python -m genil demos restore`) instead of archiving this one")
-        rows = recorded[(recorded["task"] == task.name) & (recorded["demos_key"] == key)]
+        rows = rows_of(recorded, task.name, key)
         if rows.empty:
             missing_rows.append(demonstrator_rows(config.preset, demo_set, config.demos, demonstrator, key,
                                                   code_version()))
@@ -85,7 +85,7 @@ def _archived_set(path: Path, task: str, recorded: pd.DataFrame) -> DemoSet:
     if demo_set.metadata.get("key") != path.stem:
         raise DataError(f"{path} holds the demo set of key {demo_set.metadata.get('key')!r}, not {path.stem!r}; "
                         "an archived set is named by its key: archive it again with `python -m genil demos archive`")
-    rows = recorded[(recorded["task"] == task) & (recorded["demos_key"] == path.stem)]
+    rows = rows_of(recorded, task, path.stem)
     if rows.empty:
         raise DataError(f"{path} has no demonstrator rows (demos key {path.stem}) in the demonstrators table beside "
                         "it to check it against; archive it from the results folder that holds its rows")

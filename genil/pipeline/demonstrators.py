@@ -20,13 +20,12 @@ import pandas as pd
 
 from genil.configuration.arguments import DEFAULT_RESULTS
 from genil.core.data import DemoSet
-from genil.infra.results import read_table, table_path, upsert
+from genil.infra.results import DEMONSTRATORS_FILE, read_table, table_path, upsert
 from genil.infra.store import write_text
 
 if TYPE_CHECKING:  # the config module pulls in torch; the views that read this table must not
     from genil.configuration.config import DemoConfig
 
-DEMONSTRATORS_FILE = "demonstrators.parquet"
 DEMONSTRATOR_COLUMNS = (
     "preset", "task", "demonstrator", "demos_key", "role", "checkpoint", "episode", "fraction", "length",
     "true_return", "min_room_above_good", "code_version",
@@ -57,6 +56,11 @@ def demonstrator_rows(preset: str, demo_set: DemoSet, config: DemoConfig, demons
             "min_room_above_good": config.min_room_above_good, "code_version": version}
     rows = [{**base, **t, "fraction": t["checkpoint"] / config.updates} for t in _trajectories(demo_set)]
     return pd.DataFrame(rows, columns=list(DEMONSTRATOR_COLUMNS))
+
+
+def rows_of(table: pd.DataFrame, task: str, key: str) -> pd.DataFrame:
+    """The rows of ``table`` (a demonstrators table) recorded for ``task``'s demo set ``key``."""
+    return table[(table["task"] == task) & (table["demos_key"] == key)]
 
 
 def matches_rows(recorded: pd.DataFrame, demo_set: DemoSet) -> bool:

@@ -28,6 +28,7 @@ from genil.configuration.registry import get_method
 from genil.configuration.variants import RUN_SECTIONS, changes_label
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
+from genil.infra.devices import selected_device
 from genil.infra.errors import GenilError
 from genil.infra.progress import Log, make_log
 from genil.infra.store import check_writable
@@ -48,9 +49,36 @@ class GridOptions:
     command: str = ""
     quiet: bool = False
     skip_recorded: bool = False  # leave out cells whose rows are in the results tables (genil.pipeline.recorded)
+    policy_on_cpu: bool = False  # run a policy stage that needs a GPU (see needs_gpu) on the CPU anyway
 
     def __post_init__(self) -> None:
         check_stage(self.stage)  # fail before the grid starts, not at its first cell
+
+    def stage_of(self, spec: RunSpec, device: str) -> str:
+        """The stage ``spec``'s cell runs on ``device``: ``all`` is the extrapolation stage alone where the policy
+        stage needs a GPU that ``device`` is not (unless ``policy_on_cpu``)."""
+        cpu_only = needs_gpu(spec) and device == "cpu" and not self.policy_on_cpu
+        return "extrapolation" if cpu_only and self.stage == "all" else self.stage
+
+
+def needs_gpu(spec: RunSpec) -> bool:
+    """Whether ``spec``'s policy stage needs a GPU: Atari's CNN PPO above the smoke preset (at ~120 env steps per
+    second on one core, one small-preset policy is hours and a paper one days)."""
+    return get_task(spec.task).domain == "atari" and spec.preset != "smoke"
+
+
+def gpu_notice(specs: Sequence[RunSpec], options: GridOptions, device: str) -> str | None:
+    """The one line a grid prints when some cells' policy stage needs a GPU and ``device`` is the CPU; an
+    explicit ``--stage policy`` there is an error that says how to run it anyway."""
+    tasks = sorted({s.task for s in specs if needs_gpu(s)})
+    if not tasks or device != "cpu" or options.policy_on_cpu or options.stage == "extrapolation":
+        return None
+    presets = ", ".join(sorted({s.preset for s in specs if needs_gpu(s)}))
+    if options.stage == "policy":
+        raise GenilError(f"the Atari policy stage ({', '.join(tasks)}) needs a GPU at preset {presets} and none is "
+                         "here; run it where torch sees one, or pass --policy-on-cpu to run it on the CPU anyway")
+    return (f"{', '.join(tasks)}: the Atari policy stage needs a GPU at preset {presets} and none is here, so these "
+            "cells run the extrapolation stage only (--policy-on-cpu runs the policy stage on the CPU anyway)")
 
 
 def check_unique(flag: str, values: Sequence) -> None:
@@ -99,8 +127,8 @@ def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], p
 
 
 def _execute(run: RunContext, options: GridOptions) -> RunResult:
-    return execute(run, options.stage, results_dir=options.results_dir, cache_dir=options.cache_dir,
-                   command=options.command, quiet=options.quiet)
+    return execute(run, options.stage_of(run.spec, selected_device()), results_dir=options.results_dir,
+                   cache_dir=options.cache_dir, command=options.command, quiet=options.quiet)
 
 
 def _make_demos(config: ExperimentConfig, demonstrator: int, cache_dir: Path, quiet: bool, check: bool) -> DemoSet:
@@ -144,7 +172,12 @@ def unrecorded(runs: list[RunContext], options: GridOptions, jobs: int) -> list[
     demo_sets = prepare_demos(runs, options, jobs)
     trained = [(run, demo_set) for run, demo_set in zip(runs, demo_sets, strict=True) if demo_set is not None]
     check_demo_sets_match([r for r, _ in trained], [d for _, d in trained], options.results_dir)
-    done = recorded_runs(runs, options.stage, options.results_dir)
+    stages = [options.stage_of(run.spec, selected_device()) for run in runs]
+    done = [False] * len(runs)
+    for stage in sorted(set(stages)):  # a cell whose policy stage needs a GPU is recorded by its extrapolation rows
+        chosen = [i for i, s in enumerate(stages) if s == stage]
+        for i, recorded in zip(chosen, recorded_runs([runs[i] for i in chosen], stage, options.results_dir), strict=True):
+            done[i] = recorded
     make_log(quiet=options.quiet)(f"--skip-recorded: {sum(done)} of {len(runs)} cells are in {options.results_dir}; "
                                   f"running the other {len(runs) - sum(done)}")
     return [run for run, recorded in zip(runs, done, strict=True) if not recorded]

@@ -68,7 +68,7 @@ def probe_policy(name: str, action_space: spaces.Space, rng: np.random.Generator
         low, high = action_space.low[None], action_space.high[None]
         if name == "zero":
             return lambda obs: np.zeros_like(low)
-        if name in ("random", "fallen"):
+        if name in ("random", *FALLING_PROBES):
             return lambda obs: rng.uniform(low, high).astype(low.dtype)
         if name == "alternating":
             steps = itertools.count()

@@ -22,7 +22,7 @@ from pathlib import Path
 import pandas as pd
 
 from genil.infra.errors import DataError
-from genil.infra.results import RUN_COLUMNS, RUN_IDENTITY, read_table, table_path
+from genil.infra.results import DEMONSTRATORS_FILE, RUN_COLUMNS, RUN_IDENTITY, read_table, table_path
 from genil.pipeline import demonstrators
 from genil.pipeline.demos import demos_key
 from genil.pipeline.rows import run_identity
@@ -74,8 +74,8 @@ def check_demo_sets_match(runs: Sequence[RunContext], demo_sets: Sequence, resul
         if run.spec.preset not in tables:
             tables[run.spec.preset] = demonstrators.load(results_dir, run.spec.preset)
         table = tables[run.spec.preset]
-        recorded = table[(table["task"] == run.spec.task) & (table["demos_key"] == key)]
-        where = table_path(results_dir, run.spec.preset, demonstrators.DEMONSTRATORS_FILE)
+        recorded = demonstrators.rows_of(table, run.spec.task, key)
+        where = table_path(results_dir, run.spec.preset, DEMONSTRATORS_FILE)
         if recorded.empty:
             raise DataError(
                 f"--skip-recorded: {where} has no rows for {run.spec.task} demonstrator {run.spec.demonstrator} "

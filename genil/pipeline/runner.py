@@ -36,7 +36,7 @@ from genil.infra.results import (
     upsert,
     upsert_parameters,
 )
-from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVES_FILE, curve_rows
+from genil.pipeline.curves import CURVE_MAP_FILE, CURVES_FILE, curve_rows, record_curves
 from genil.pipeline.demos import load_or_create_demos
 from genil.pipeline.extrapolation_stage import extrapolation_stage
 from genil.pipeline.fit_stage import fit_or_load
@@ -73,7 +73,7 @@ def check_storable(run: RunContext, results_dir: Path) -> None:
     or hold this run under another config hash."""
     spec = run.spec
     check_variant(results_dir, spec.variant, run.config, (*run.method.sections, *RUN_SECTIONS))
-    check_results(results_dir, spec.preset, run_identity(spec, run.key))
+    check_results(results_dir, spec.preset, run_identity(spec, run.key), others=(CURVES_FILE, CURVE_MAP_FILE))
 
 
 def check_horizon(demo_set: DemoSet, horizon: int | None) -> None:
@@ -141,5 +141,5 @@ def execute(
         upsert_parameters(table_path(results_dir, spec.preset, PARAMETERS_FILE), parameter_rows(spec, key, config))
     curves = curve_rows({c: rows[c].iloc[0] for c in RUN_IDENTITY}, directory, [p["trial"] for p in policies]) if policies else None
     if curves is not None and not curves.empty:
-        upsert(table_path(results_dir, spec.preset, CURVES_FILE), curves, CURVE_KEY, CURVE_COLUMNS)
+        record_curves(results_dir, spec.preset, curves)
     return RunResult(spec, directory, rows, points, cached)

@@ -37,8 +37,8 @@ from genil.core.tasks import TASKS
 from genil.estimators.paired import compare_paired, paired_verdict
 from genil.estimators.significance import AGGREGATE, holm_correct
 from genil.infra.errors import DataError, GenilError
-from genil.infra.results import read_table, table_path
-from genil.infra.store import write_text
+from genil.infra.results import DEMONSTRATORS_FILE, read_table, table_path
+from genil.infra.store import write_texts
 from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
 from genil.views.reports import arm_name, comparison_rows, describe_unit, models_text, provenance, unit_means
 from genil.views.task_scale import CALIBRATED, SOURCE, calibrate, reading_notes, task_scales
@@ -47,7 +47,6 @@ PLAN_FILE = "analysis.toml"
 GOOD_DEMO = "good_demo"
 GOOD_DEMO_METRICS = ("normalized_score", "return_mean", CALIBRATED)
 """The metrics on which a method is compared with its demonstrators' good demos."""
-DEMONSTRATORS_TABLE = "demonstrators.parquet"  # written by `python -m genil demos` (genil.pipeline.demonstrators)
 TESTS = ("paired-t",)
 FAMILIES = ("tasks", "plan")
 PerTask = tuple[tuple[str, tuple[int, ...]], ...]  # ((task, (demonstrator seed, ...)), ...)
@@ -301,7 +300,7 @@ def _good_demo_rows(chosen: pd.DataFrame, metric: str, results_dir: Path, preset
     good = chosen.assign(method=GOOD_DEMO, config_hash=GOOD_DEMO, value=1.0)
     if metric == "normalized_score":
         return good
-    recorded = read_table(table_path(results_dir, preset, DEMONSTRATORS_TABLE),
+    recorded = read_table(table_path(results_dir, preset, DEMONSTRATORS_FILE),
                           ("task", "demonstrator", "role", "true_return"))
     recorded = recorded[recorded["role"] == "good"].set_index(["task", "demonstrator"])["true_return"]
     pairs = list(zip(good["task"], good["demonstrator"].astype(int), strict=True))
@@ -373,6 +372,5 @@ def write_plan_report(plan: AnalysisPlan, results_dir: Path) -> str:
         "",
         mixed_table(shown, first=["against", "metric"]),
     ])
-    write_text(md_path, text)
-    write_text(csv_path, table.to_csv(index=False))
+    write_texts({md_path: text, csv_path: table.to_csv(index=False)})
     return text

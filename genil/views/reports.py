@@ -41,7 +41,7 @@ from genil.estimators.significance import AGGREGATE, compare_by_task
 from genil.infra.errors import DataError
 from genil.infra.provenance import mixed_hardware
 from genil.infra.results import UNIT, describe_available, load_runs, table_path
-from genil.infra.store import write_text
+from genil.infra.store import write_texts
 
 SCORE = "normalized_score"
 CORRELATIONS = ("spearman", "kendall", "partial_spearman_length")
@@ -391,6 +391,5 @@ def write_comparison(results_dir: Path, preset: str, a: str, b: str, *, metric: 
         *[f"- {note}" for note in notes],
         "",
     ])
-    write_text(md_path, text)
-    write_text(csv_path, result.to_csv(index=False))
+    write_texts({md_path: text, csv_path: result.to_csv(index=False)})
     return text
