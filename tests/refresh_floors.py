@@ -328,7 +328,7 @@ def main(argv=None) -> int:
     parser.add_argument("--write", action="store_true", help="write the new floors (or fixtures) instead of only printing")
     parser.add_argument("--regenerate-fixtures", action="store_true", help="re-record tests/data/*.npz instead of floors")
     parser.add_argument("--readme-table", action="store_true",
-                        help="print the README's sabotage table from the floors file (paste it between its markers)")
+                        help="print docs/ci-guard.md's sabotage table from the floors file (paste it between its markers)")
     args = parser.parse_args(argv)
     if args.readme_table:
         print("\n".join(sabotage_table(guard.load_floors())))

@@ -2,8 +2,8 @@
 
 Every committed view (leaderboard, GenIL-vs-T-REX reports, the pre-specified
 plan's report, Table 1) must be what the documented command regenerates from
-the committed tidy tables, byte for byte, and the README's Results section
-must quote Table 1 and the planner's output.
+the committed tidy tables, byte for byte, and the manual's Results page
+(``docs/results.md``) must quote Table 1 and the planner's output.
 """
 
 import re
@@ -24,6 +24,16 @@ ROOT = Path(__file__).resolve().parent.parent
 PRESET = "small"
 
 TABLE = ROOT / "results" / PRESET / "runs.parquet"
+RESULTS_PAGE = ROOT / "docs" / "results.md"
+"""The manual's Results page: it quotes the committed views (Table 1, the verdicts, the leaderboards, the planner)."""
+
+
+def results_section() -> str:
+    """The Results page's section "Results (`small` preset, committed)": from its title to "The confirmatory run"."""
+    text = RESULTS_PAGE.read_text()
+    start, end = "# Results (`small` preset", "\n## The confirmatory run ("
+    assert start in text and end in text, f"docs/results.md lacks its sections {start!r} and {end.strip()!r}"
+    return text.split(start)[1].split(end)[0]
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -38,7 +48,7 @@ COMPARISONS = [("trex", metric) for metric in ("normalized_score", "return_mean"
                                               "probe_zero_vs_good", "probe_random_vs_good", "probe_alternating_vs_good",
                                               "probe_noop_vs_good")]
 COMPARISONS += [("drex", "normalized_score"), ("drex", "spearman")]
-"""The README's committed comparisons: GenIL against each of these (method, metric)."""
+"""The committed comparisons (docs/results.md gives their commands): GenIL against each of these (method, metric)."""
 
 
 def _comparison_file(b: str, metric: str) -> str:
@@ -80,7 +90,7 @@ MixedLM fit); its text, and every Markdown view (rounded numbers), must be ident
 def assert_view_regenerates(ours: Path, committed: Path) -> None:
     """``ours`` (regenerated) equals the committed view: byte for byte, or for a CSV cell for cell with numbers to
     :data:`VIEW_RTOL`."""
-    stale = f"{committed.relative_to(ROOT)} is stale: regenerate it with the commands in the README's Results section"
+    stale = f"{committed.relative_to(ROOT)} is stale: regenerate it with the commands in docs/results.md"
     if committed.suffix != ".csv":
         assert ours.read_text() == committed.read_text(), stale
         return
@@ -94,35 +104,35 @@ def assert_view_regenerates(ours: Path, committed: Path) -> None:
             assert mine[column].astype(str).tolist() == theirs[column].astype(str).tolist(), f"{stale} (column {column})"
 
 
-def assert_readme_quotes_table1(table1: str, readme: str) -> None:
-    """The first HalfCheetah and Hopper rows of ``readme`` quote Table 1's (``table1``, its Markdown) mean ± std
+def assert_page_quotes_table1(table1: str, page: str) -> None:
+    """The first HalfCheetah and Hopper rows of ``page`` (docs/results.md's text) quote Table 1's (``table1``, its Markdown) mean ± std
     of GenIL, T-REX, D-REX and BC."""
     measured = table1.split("## Published numbers")[0]
     for task in ("HalfCheetah", "Hopper"):
         cells = re.search(rf"^\| {task} \|(.*)$", measured, re.M).group(1).split("|")
         avg_std = [(cells[k].strip(" *"), cells[k + 1].strip()) for k in (0, 3, 6, 9)]  # GenIL, T-REX, D-REX, BC
-        row = re.search(rf"^\| {task} \|(.*)$", readme, re.M).group(1).split("|")
+        row = re.search(rf"^\| {task} \|(.*)$", page, re.M).group(1).split("|")
         quoted = [tuple(cell.replace("*", "").strip().split(" ± ")) for cell in row[:4]]
-        assert quoted == avg_std, f"README Results row {task} does not match Table 1"
+        assert quoted == avg_std, f"docs/results.md: the Table 1 row {task} does not match Table 1"
 
 
-def test_readme_results_table_quotes_table1(regenerated):
-    assert_readme_quotes_table1((regenerated / "paper_figures" / "small" / "table1_small.md").read_text(),
-                                (ROOT / "README.md").read_text().split("**Table 1, the pilot**")[1])
+def test_the_results_page_quotes_table1(regenerated):
+    assert_page_quotes_table1((regenerated / "paper_figures" / "small" / "table1_small.md").read_text(),
+                              RESULTS_PAGE.read_text().split("**Table 1, the pilot**")[1])
 
 
 PLANNED = [("trex", "spearman"), ("trex", "normalized_score")]
-"""The README's planner tables: GenIL against T-REX, one seed per demonstrator (the confirmatory design)."""
+"""The Results page's planner tables: GenIL against T-REX, one seed per demonstrator (the confirmatory design)."""
 
 
 @pytest.mark.parametrize("b, metric", PLANNED)
-def test_readme_quotes_the_planner(b, metric, capsys, monkeypatch):
+def test_the_results_page_quotes_the_planner(b, metric, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
     argv = ["plan", "--preset", PRESET, "--a", "genil", "--b", b, "--metric", metric, "--seeds-per-demonstrator", "1"]
     assert genil_main(argv) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| `")]
-    readme = (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
-    assert rows and all(row in readme for row in rows), f"README's planner table for {b} / {metric} is stale"
+    section = results_section()
+    assert rows and all(row in section for row in rows), f"docs/results.md's planner table for {b} / {metric} is stale"
 
 
 def test_the_confirmatory_plan_is_separate_from_the_pilot():

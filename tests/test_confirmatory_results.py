@@ -4,7 +4,7 @@ The plan (``analysis.toml`` there) was committed before any of these rows
 existed. Every planned cell has its rows; the archived demo sets
 (``demo_sets/``) are the ones behind them; and every committed view of these
 rows (the plan's report, the leaderboard, Table 1) is what its documented
-command regenerates, byte for byte, and the README quotes them.
+command regenerates, byte for byte, and the manual's Results page (``docs/results.md``) quotes them.
 """
 
 import re
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from test_committed_results import assert_readme_quotes_table1, assert_view_regenerates
+from test_committed_results import RESULTS_PAGE, assert_page_quotes_table1, assert_view_regenerates, results_section
 
 from genil.cli import main as genil_main
 from genil.core.data import DemoSet
@@ -135,7 +135,7 @@ VIEWS = [("results/confirmatory/small/LEADERBOARD.md",) * 2,
 
 @pytest.fixture(scope="module")
 def regenerated(tmp_path_factory):
-    """The README's view commands for the confirmatory run, on a copy of its tables; the working folder."""
+    """The view commands docs/results.md gives for the confirmatory run, on a copy of its tables; the working folder."""
     work = tmp_path_factory.mktemp("confirmatory")
     for name in ("confirmatory", "supplementary"):
         shutil.copytree(ROOT / "results" / name / PRESET, work / "results" / name / PRESET,
@@ -155,17 +155,13 @@ def test_committed_confirmatory_view_is_what_its_command_regenerates(regenerated
     assert_view_regenerates(regenerated / regenerated_path, ROOT / committed_path)
 
 
-def _results_section() -> str:
-    return (ROOT / "README.md").read_text().split("## Results (`small` preset")[1].split("\n## ")[0]
-
-
-def test_readme_verdicts_quote_the_confirmatory_report_with_the_pilot_beside_it(regenerated, markdown_tables):
-    """Each row of the README's verdict table is the plan's row: means, diff [CI], Holm p, d_z, verdict; then the pilot's."""
+def test_the_verdict_table_quotes_the_confirmatory_report_with_the_pilot_beside_it(regenerated, markdown_tables):
+    """Each row of the verdict table in docs/results.md is the plan's row: means, diff [CI], Holm p, d_z, verdict; then the pilot's."""
     def report_rows(path: Path) -> list[list[str]]:  # the report's first table: the plan's tests
         return markdown_tables(path.read_text())[0][1:]
 
     pilot = {tuple(r[:3]): r for r in report_rows(ROOT / "results" / PRESET / "analysis_pilot.md")}
-    readme = _results_section()
+    section = results_section()
     rows = report_rows(regenerated / "results" / "confirmatory" / PRESET / "analysis_confirmatory.md")
     assert len(rows) == 14
     for row in rows:
@@ -174,12 +170,12 @@ def test_readme_verdicts_quote_the_confirmatory_report_with_the_pilot_beside_it(
         old = pilot[(against, metric, task)]
         quoted = (f"| {against} | {metric} | {task} | {mean_a} | {mean_b} | {diff} {ci} | {holm} | {dz} | {verdict} "
                   f"| {old[9]} {old[10]}, {old[13]} |")
-        assert quoted in readme, f"README's verdict table lacks or misquotes: {quoted}"
+        assert quoted in section, f"docs/results.md's verdict table lacks or misquotes: {quoted}"
 
 
-def test_readme_results_table_quotes_the_confirmatory_table1(regenerated):
+def test_the_results_page_quotes_the_confirmatory_table1(regenerated):
     table1 = regenerated / "paper_figures" / "confirmatory" / PRESET / "table1_small.md"
-    assert_readme_quotes_table1(table1.read_text(), _results_section().split("Table 1, the confirmatory run")[1])
+    assert_page_quotes_table1(table1.read_text(), results_section().split("Table 1, the confirmatory run")[1])
 
 
 def _calibration_rows(board: str, task: str, markdown_tables) -> dict[str, list[str]]:
@@ -190,29 +186,31 @@ def _calibration_rows(board: str, task: str, markdown_tables) -> dict[str, list[
     return rows
 
 
-def test_readme_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated, markdown_tables):
-    """The README's "<task> score, IQM" rows, the oracle's included (the calibration asked of the policy stage)."""
+def test_the_results_page_quotes_the_confirmatory_leaderboards_iqm_scores(regenerated, markdown_tables):
+    """The "<task> score, IQM" rows of docs/results.md, the oracle's included (the calibration asked of the policy stage)."""
     board = (regenerated / "results" / "confirmatory" / PRESET / "LEADERBOARD.md").read_text()
-    readme = _results_section().split("Table 1, the confirmatory run")[1].split("### The pilot")[0]
+    section = results_section().split("Table 1, the confirmatory run")[1]
+    assert "\n## The pilot (" in section, "docs/results.md lacks its section on the pilot"
+    section = section.split("\n## The pilot (")[0]
     for task, label in (("halfcheetah", "HalfCheetah"), ("hopper", "Hopper")):
         rows = _calibration_rows(board, task, markdown_tables)
         iqm = [float(rows[f"`{m}`"][3]) for m in SIX_METHODS]  # "IQM score (demonstrators)"
-        quoted = re.search(rf"^\| {label} score, IQM \|(.*)$", readme, re.M).group(1).split("|")
+        quoted = re.search(rf"^\| {label} score, IQM \|(.*)$", section, re.M).group(1).split("|")
         assert [float(c.replace("*", "").replace("−", "-")) for c in quoted[:6]] == [round(v, 2) for v in iqm]
 
 
-def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_readme(regenerated, plan, markdown_tables):
+def test_the_supplementary_oracle_is_apart_from_the_plan_and_quoted_by_the_results_page(regenerated, plan, markdown_tables):
     """Seeds 1-4 of Hopper's ``oracle`` on the planned demonstrators, in their own results dir (no verdict reads
-    them); the README quotes their leaderboard row."""
+    them); docs/results.md quotes their leaderboard row."""
     supplementary = pd.read_parquet(ROOT / "results" / "supplementary" / PRESET / "runs.parquet")
     assert set(supplementary["task"]) == {"hopper"} and set(supplementary["method"]) == {"oracle"}
     assert set(supplementary["seed"]) == {1, 2, 3, 4}
     assert set(supplementary["demonstrator"]) == set(plan.demonstrators_of("hopper"))
     board = (regenerated / "results" / "supplementary" / PRESET / "LEADERBOARD.md").read_text()
     mean, ci, _, iqm, *_, mean_return = _calibration_rows(board, "hopper", markdown_tables)["`oracle`"][:9]
-    readme = " ".join((ROOT / "README.md").read_text().split("a supplementary `oracle` shows")[1].split("\n## ")[0].split())
-    assert f"average a true return of {mean_return}" in readme
-    assert f"mean score is {iqm} (mean {mean} {ci})" in readme
+    page = " ".join(RESULTS_PAGE.read_text().split("a supplementary `oracle` shows")[1].split("\n## ")[0].split())
+    assert f"average a true return of {mean_return}" in page
+    assert f"mean score is {iqm} (mean {mean} {ci})" in page
 
 
 def test_the_hopper_leaderboard_shows_what_counting_steps_scores_beside_each_spearman(regenerated, runs, markdown_tables):

@@ -111,7 +111,7 @@ def test_each_band_is_set_from_its_seeds_and_proven_by_a_sabotage():
 
 def test_every_sabotage_proves_a_band_and_genil_without_offspring_fails_on_both_tasks():
     """Each sabotage proves a band somewhere, but two. ``no_mutation`` moves no guarded metric on these sets
-    (README says so). ``no_offspring`` trips GenIL's held-out pair accuracy band on both tasks at every sabotage
+    (docs/ci-guard.md says so). ``no_offspring`` trips GenIL's held-out pair accuracy band on both tasks at every sabotage
     seed, by less than the margin: without offspring the held-out pairs are demo against demo, all ranked right
     (1.0), while GenIL's own include its offspring's (0.95 on HalfCheetah, 0.91 on Hopper); the correlations
     alone cannot tell GenIL from T-REX there (GenIL's seed spread on one demonstrator is too wide)."""
@@ -149,15 +149,16 @@ def test_the_floors_were_measured_on_the_code_that_runs_now():
         + f". Re-measure them: {guard.REMEASURE} (then commit tests/regression_floors.toml and .md)")
 
 
-def test_the_floors_table_and_the_readme_table_are_views_of_the_floors_file():
+def test_the_floors_table_and_the_docs_table_are_views_of_the_floors_file():
     import refresh_floors
 
     assert refresh_floors.TABLE.read_text() == refresh_floors.render_table(FLOORS), f"regenerate it: {guard.REMEASURE}"
-    readme = (guard.ROOT / "README.md").read_text()
-    block = re.search(r"<!-- sabotage table -->\n(.*?)\n<!-- end sabotage table -->", readme, re.S)
-    assert block, "README.md lacks the sabotage table between its markers"
+    page = (guard.ROOT / "docs" / "ci-guard.md").read_text()
+    block = re.search(r"<!-- sabotage table -->\n(.*?)\n<!-- end sabotage table -->", page, re.S)
+    assert block, "docs/ci-guard.md lacks the sabotage table between its markers"
     assert block.group(1).splitlines() == refresh_floors.sabotage_table(FLOORS), (
-        "README's sabotage table is not the floors file's: paste `python tests/refresh_floors.py --readme-table`")
+        "docs/ci-guard.md's sabotage table is not the floors file's: paste "
+        "`python tests/refresh_floors.py --readme-table` between its markers")
 
 
 @pytest.mark.parametrize("name", guard.fixture_names())

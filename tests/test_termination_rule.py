@@ -75,11 +75,11 @@ def test_the_committed_decision_regenerates_from_the_committed_rows(tmp_path):
     assert body(text) == body(committed) and "**Choice: `cut`.**" in committed
 
 
-def test_the_readme_quotes_the_decision_as_generated():
+def test_the_results_page_quotes_the_decision_as_generated():
     from pathlib import Path
 
     root = Path(__file__).resolve().parent.parent
     committed = (root / "results" / "tuning" / "small" / rule.REPORT).read_text().splitlines()
-    readme = (root / "README.md").read_text()
+    page = (root / "docs" / "results.md").read_text()
     for step in (line for line in committed if line.startswith(("1. Mechanism", "2. Policy"))):
-        assert step in readme, step
+        assert step in page, f"docs/results.md does not quote the decision's step: {step}"

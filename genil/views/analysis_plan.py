@@ -157,7 +157,7 @@ def _read(path: Path) -> dict:
     try:
         text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
-        raise GenilError(f"analysis plan {path} does not exist; pass --plan PATH (see the README)") from None
+        raise GenilError(f"analysis plan {path} does not exist; pass --plan PATH (see docs/statistics.md)") from None
     except UnicodeDecodeError as error:
         raise GenilError(f"analysis plan {path} is not UTF-8 text (byte 0x{error.object[error.start]:02x} at offset "
                          f"{error.start}); save it as UTF-8") from None
