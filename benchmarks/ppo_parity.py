@@ -27,6 +27,11 @@ Run: ``python benchmarks/ppo_parity.py`` (writes the report; exit 1 when parity 
 
 Hopper failed the criterion on its first 5 seeds; what follows, also fixed before any of its rows, is
 :data:`FOLLOW_UP`.
+
+That criterion cannot fail for a reason: SB3 retrained on the same seeds on another CPU fails it against the
+SB3 arm. So Hopper is decided by the **equivalence check** (:data:`EQUIVALENCE`, fixed before any of its
+numpy rows and before its control's rows were read): an equivalence test with a stated margin on 15
+demonstrators per arm, and an SB3-against-SB3 control of the same size that must pass it first.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from genil.infra.store import write_text  # noqa: E402
 from genil.views.reports import fmt, markdown_table  # noqa: E402
 
 CONFIRMATORY_TABLE = ROOT / "results" / "confirmatory" / "small" / "demonstrators.parquet"
+SECOND_CONFIRMATORY_TABLE = ROOT / "results" / "confirmatory2" / "small" / "demonstrators.parquet"
 PARITY_TABLE = ROOT / "benchmarks" / "ppo_parity" / "small" / "demonstrators.parquet"
 REPORT = ROOT / "benchmarks" / "ppo_parity.md"
 TASKS = ("halfcheetah", "hopper")
@@ -52,7 +58,9 @@ FOLLOW_UP = ("Hopper failed on seeds 5-9 (two of its five numpy demonstrators st
              "Fixed before any further row: a second sample, numpy on Hopper seeds 10-19 against the SB3 "
              "demonstrators of the same seeds, must pass the same criterion on its own and on all 15 seeds "
              "together before Hopper's policy stage may use numpy. The first sample's pairs were trained on an Intel "
-             "Xeon, the second's on an AMD EPYC: each pair on one machine.")
+             "Xeon, the second's on an AMD EPYC: each pair on one machine. That criterion passes or fails SB3 against "
+             "itself by the draw of seeds, so the equivalence check below replaces the second sample (its numpy "
+             "rows are that check's first ten).")
 POINTS = {"25 % (update 60)": 60, "50 % (update 120)": 120, "100 % (update 240)": 240}
 
 
@@ -133,12 +141,84 @@ def task_lines(task: str) -> tuple[list[list[str]], bool, str]:
     return lines + more + pooled, alone and both, verdict
 
 
+EQUIVALENCE = {
+    "task": "hopper",
+    "numpy": tuple(range(10, 25)),    # numpy demonstrators, trained on an AMD EPYC (Zen 3) into PARITY_TABLE
+    "sb3": tuple(range(10, 25)),      # the first confirmatory run's SB3 demonstrators (AMD EPYC)
+    "control": tuple(range(25, 40)),  # the second confirmatory run's SB3 demonstrators (AMD EPYC)
+    "margin": 0.30,                   # of the SB3 arm's mean
+    "alpha": 0.05,
+}
+"""The equivalence check. The statistic is each demonstrator's mean true return over its 25 checkpoints (its
+learning curve's area); arms are compared unpaired (Welch), since one seed trained by two backends gives two
+unrelated runs. Two one-sided Welch t-tests: equivalent when the difference of the means lies within
+±margin × the SB3 arm's mean at ``alpha``. The control (SB3 on other seeds against the SB3 arm) must pass first,
+or the check has no power and decides nothing. The margin is what 15 demonstrators per arm can show: at the
+SB3 arm's spread (sd ~420 around ~1,380) a true difference of 0 passes with ~80 % probability at 30 %."""
+
+
+def welch_tost(a: np.ndarray, b: np.ndarray, margin: float) -> dict[str, float]:
+    """Equivalence of mean(a) and mean(b), shapes (n_a,) and (n_b,), within ±``margin``: two one-sided Welch
+    t-tests. Returns ``diff`` (mean(a) - mean(b)), its 90 % interval ``low``/``high``, Welch's ``df`` and ``p``
+    (the larger one-sided p; below alpha: equivalent)."""
+    from scipy import stats
+
+    var_a, var_b = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
+    se = float(np.sqrt(var_a + var_b))
+    df = float((var_a + var_b) ** 2 / (var_a**2 / (a.size - 1) + var_b**2 / (b.size - 1)))
+    diff = float(a.mean() - b.mean())
+    p = max(stats.t.sf((diff + margin) / se, df), stats.t.cdf((diff - margin) / se, df))
+    half = float(stats.t.ppf(0.95, df)) * se
+    return {"diff": diff, "low": diff - half, "high": diff + half, "df": df, "p": float(p)}
+
+
+def equivalence_lines() -> tuple[list[str], bool | None]:
+    """The equivalence check's report lines and verdict: True (numpy equivalent), False (not shown), None (not
+    decided: its rows are incomplete, or the control fails)."""
+    check, task = EQUIVALENCE, EQUIVALENCE["task"]
+    numpy_arm = curves(PARITY_TABLE, task, "numpy").reindex(check["numpy"]).mean(axis=1).dropna()
+    sb3_arm = curves(CONFIRMATORY_TABLE, task).reindex(check["sb3"]).mean(axis=1).dropna()
+    control = (curves(SECOND_CONFIRMATORY_TABLE, task).reindex(check["control"]).mean(axis=1).dropna()
+               if SECOND_CONFIRMATORY_TABLE.is_file() else pd.Series(dtype=float))
+    seeds = {name: f"{check[name][0]}-{check[name][-1]}" for name in ("numpy", "sb3", "control")}
+    lines = [f"## Equivalence check ({task}; fixed before its numpy rows)", "",
+             f"numpy demonstrators {seeds['numpy']} and SB3 on other seeds {seeds['control']} (the control), each "
+             f"against SB3 demonstrators {seeds['sb3']}: mean true return over all checkpoints per demonstrator, two "
+             f"one-sided Welch t-tests within ±{check['margin']:.0%} of the SB3 arm's mean at alpha "
+             f"{check['alpha']:g}. The control must pass, or nothing is decided.", ""]
+    have = {"numpy": len(numpy_arm), "sb3": len(sb3_arm), "control": len(control)}
+    if any(have[name] < len(check[name]) for name in have):
+        lines.append("**Not run yet**: " + ", ".join(f"{name} {have[name]} of {len(check[name])} demonstrators"
+                                                     for name in have) + ". Commands: `python -m genil demos --task "
+                     f"hopper --preset small --demo-seeds $(seq 10 24) --set demos.ppo.backend=numpy --results-dir "
+                     "benchmarks/ppo_parity` (the control is the second confirmatory run's own demonstrators).")
+        return lines + [""], None
+    margin = check["margin"] * float(sb3_arm.mean())
+    rows, passed = [], {}
+    for name, arm in (("control (sb3)", control), ("numpy", numpy_arm)):
+        result = welch_tost(arm.to_numpy(), sb3_arm.to_numpy(), margin)
+        passed[name] = result["p"] < check["alpha"]
+        rows.append([name, f"{fmt(arm.mean(), 1)} (n={len(arm)})", f"{fmt(sb3_arm.mean(), 1)} (n={len(sb3_arm)})",
+                     f"{fmt(result['diff'], 1)} [{fmt(result['low'], 1)}, {fmt(result['high'], 1)}]",
+                     f"±{fmt(margin, 1)}", f"{result['p']:.3g}", "equivalent" if passed[name] else "not shown"])
+    verdict = None if not passed["control (sb3)"] else passed["numpy"]
+    lines += [markdown_table(["arm", "mean", "sb3 arm mean", "diff [90 % CI]", "margin", "TOST p", "result"], rows,
+                             "lrrrrrl"), "",
+              {None: "**Not decided**: the control does not pass, so this check cannot tell a backend from seeds.",
+               True: "**numpy is equivalent to SB3 on Hopper**: Hopper's policy stage may use it.",
+               False: "**Equivalence not shown**: Hopper keeps SB3's update."}[verdict], ""]
+    return lines, verdict
+
+
 def report() -> tuple[str, dict[str, bool]]:
     """The report's Markdown and, per task, whether parity holds."""
     lines, verdicts, how = [], {}, {}
     for task in TASKS:
         task_rows, verdicts[task], how[task] = task_lines(task)
         lines += task_rows
+    equivalence, decided = equivalence_lines()
+    if decided is not None:  # the equivalence check decides its task when it decides at all
+        verdicts[EQUIVALENCE["task"]], how[EQUIVALENCE["task"]] = decided, "equivalence check"
     header = ["task", "sample (demonstrator seeds)", "point of the budget", "sb3: mean [95 % CI]", "numpy: mean",
               "numpy - sb3, paired [95 % CI]", "numpy mean in sb3's CI", "sb3, all its demonstrators: mean [95 % CI]"]
     verdict = " and ".join(f"{t}: {'parity' if ok else 'NO parity'} ({how[t]})" for t, ok in verdicts.items())
@@ -158,6 +238,7 @@ def report() -> tuple[str, dict[str, bool]]:
         "",
         markdown_table(header, lines, "lllrrrlr"),
         "",
+        *equivalence,
     ])
     return text, verdicts
 

@@ -34,3 +34,20 @@ def test_both_arms_use_the_same_demonstrator_seeds_and_the_numpy_backend_keys_ap
         seeds = list(numpy_arm.index)
         assert not parity.arm_keys(task, "numpy", seeds) & parity.arm_keys(task, "sb3", seeds), \
             "backend numpy is in the demonstrator key"
+
+
+def test_the_equivalence_check_is_statsmodels_welch_tost_and_refuses_to_decide_when_its_control_fails():
+    import numpy as np
+    from statsmodels.stats.weightstats import ttost_ind
+
+    parity = _parity_module()
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(1400, 400, 15), rng.normal(1300, 450, 15)
+    result = parity.welch_tost(a, b, 400.0)
+    assert result["p"] == ttost_ind(a, b, -400.0, 400.0, usevar="unequal")[0]
+    assert result["low"] < result["diff"] < result["high"] and result["diff"] == a.mean() - b.mean()
+    assert parity.welch_tost(a, b + 2000, 400.0)["p"] > 0.99  # far apart: equivalence not shown
+    lines, verdict = parity.equivalence_lines()
+    numpy_rows = parity.curves(parity.PARITY_TABLE, "hopper", "numpy").reindex(parity.EQUIVALENCE["numpy"]).dropna()
+    if len(numpy_rows) < len(parity.EQUIVALENCE["numpy"]):
+        assert verdict is None and any(line.startswith("**Not run yet**") for line in lines)
