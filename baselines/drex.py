@@ -42,9 +42,9 @@ class DrexConfig:
     continuous ones). Less noise ranks higher.
     """
 
-    noise_levels: tuple[float, ...] = bounded((1.0, 0.75, 0.5, 0.25, 0.02), ge=0, le=1)
-    rollouts_per_level: int = bounded(5, ge=1)
-    max_episode_steps: int | None = bounded(None, ge=1)
+    noise_levels: tuple[float, ...] = bounded((1.0, 0.75, 0.5, 0.25, 0.02), ge=0, le=1)  # eps of each rank, worst first
+    rollouts_per_level: int = bounded(5, ge=1)  # noisy BC rollouts per noise level
+    max_episode_steps: int | None = bounded(None, ge=1)  # a rollout's horizon (None: the env's)
 
     def __post_init__(self) -> None:
         check_fields(self, "drex")

@@ -190,7 +190,7 @@ def equivalence_lines() -> tuple[list[str], bool | None]:
     if any(have[name] < len(check[name]) for name in have):
         lines.append("**Not run yet**: " + ", ".join(f"{name} {have[name]} of {len(check[name])} demonstrators"
                                                      for name in have) + ". Commands: `python -m genil demos --task "
-                     f"hopper --preset small --demo-seeds $(seq 10 24) --set demos.ppo.backend=numpy --results-dir "
+                     "hopper --preset small --demo-seeds $(seq 10 24) --set demos.ppo.backend=numpy --results-dir "
                      "benchmarks/ppo_parity` (the control is the second confirmatory run's own demonstrators).")
         return lines + [""], None
     margin = check["margin"] * float(sb3_arm.mean())

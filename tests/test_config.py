@@ -57,7 +57,8 @@ def test_overrides_are_typed():
 @pytest.mark.parametrize(
     "override,message",
     [
-        ("genetic.crossover_stp=5", "has no field 'crossover_stp'"),
+        ("genetic.crossover_stp=5", "has no field 'crossover_stp'; did you mean 'crossover_step'?"),
+        ("genetc.crossover_step=5", "has no section 'genetc'; did you mean 'genetic'?"),
         ("genetic.crossover_step=five", "expected a value of type int"),
         ("genetic.crossover_step=0", "genetic.crossover_step"),
         ("genetic.n_offspring=0", "genetic.n_offspring"),

@@ -14,14 +14,14 @@ demos from checkpoints 40 and 220 (MuJoCo) or 400 and 1000 (Atari).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import typing
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from genil.configuration.dataclass_io import field_values, parse_value, to_plain
+from genil.configuration.dataclass_io import field_values, to_plain
+from genil.configuration.overrides import apply_overrides
 from genil.configuration.presets import preset_values
 from genil.configuration.registry import REGISTRY, method_class
 from genil.core.reward.config import RewardConfig
@@ -45,16 +45,16 @@ class PPOConfig:
     on MuJoCo's MLP policies; MuJoCo only, always on the CPU).
     """
 
-    n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")
-    batch_size: int = bounded(64, ge=2, why="(SB3 normalises advantages per batch)")
-    n_epochs: int = bounded(10, ge=1)
-    learning_rate: float = bounded(3e-4, gt=0)
-    gamma: float = bounded(0.99, gt=0, le=1)
-    gae_lambda: float = bounded(0.95, ge=0, le=1)
-    clip_range: float = bounded(0.2, gt=0)
-    ent_coef: float = bounded(0.0, ge=0)
+    n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")  # steps per env per update
+    batch_size: int = bounded(64, ge=2, why="(SB3 normalises advantages per batch)")  # minibatch size
+    n_epochs: int = bounded(10, ge=1)  # passes over each rollout
+    learning_rate: float = bounded(3e-4, gt=0)  # Adam
+    gamma: float = bounded(0.99, gt=0, le=1)  # discount
+    gae_lambda: float = bounded(0.95, ge=0, le=1)  # GAE lambda
+    clip_range: float = bounded(0.2, gt=0)  # PPO clip
+    ent_coef: float = bounded(0.0, ge=0)  # entropy bonus weight
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
-    backend: Literal["sb3", "numpy"] = "sb3"
+    backend: Literal["sb3", "numpy"] = "sb3"  # sb3, or numpy: the same update in NumPy (MuJoCo)
 
     def __post_init__(self) -> None:
         check_fields(self, "ppo")
@@ -93,15 +93,16 @@ class DemoConfig(_UpdateBudget):
     change what one demonstrator is, so they are not part of its cache key.
     """
 
-    n_demonstrators: int = bounded(5, ge=1)
-    n_envs: int = bounded(1, ge=1)
+    n_demonstrators: int = bounded(5, ge=1)  # demonstrators a default grid uses (seed s -> s mod this)
+    n_envs: int = bounded(1, ge=1)  # parallel envs of its PPO
     updates: int = bounded(480, ge=1)  # the paper's 1M steps are 488 updates; its last checkpoint (every 20) is 480
-    checkpoint_every: int = bounded(20, ge=1)
-    bad_checkpoint: int = 40
-    good_checkpoint: int = 220
+    checkpoint_every: int = bounded(20, ge=1)  # updates between saved checkpoints
+    bad_checkpoint: int = 40  # the bad demo: a rollout of this checkpoint
+    good_checkpoint: int = 220  # the good demo
+    # checkpoints whose rollouts are the unseen trajectories the extrapolation stage ranks
     unseen_checkpoints: tuple[int, ...] = (20, 60, 100, 140, 180, 260, 300, 340, 380, 420, 460, 480)
-    episodes_per_checkpoint: int = bounded(1, ge=1)
-    max_episode_steps: int | None = bounded(None, ge=1)
+    episodes_per_checkpoint: int = bounded(1, ge=1)  # rollouts recorded per checkpoint
+    max_episode_steps: int | None = bounded(None, ge=1)  # rollouts' horizon (None: the env's)
     normalize: bool = True
     min_room_above_good: float = bounded(1.0, ge=0)
     misordered: Literal["error", "warn"] = "error"
@@ -168,15 +169,16 @@ class PolicyConfig(_UpdateBudget):
     demonstrators' PPO sees it); off, the true reward is given unscaled.
     """
 
-    updates: int = bounded(480, ge=1)
-    n_envs: int = bounded(1, ge=1)
+    updates: int = bounded(480, ge=1)  # PPO updates per policy
+    n_envs: int = bounded(1, ge=1)  # parallel envs of its PPO
     n_models: int = bounded(5, ge=1)
-    eval_episodes: int = bounded(10, ge=1)
+    eval_episodes: int = bounded(10, ge=1)  # true-return episodes per evaluated policy
     reward_scaling: str = bounded("return_std", choices=REWARD_SCALINGS)
     control_cost_weight: float = bounded(0.0, ge=0)
     alive_bonus: float = bounded(0.0)
     normalize_observations: bool = False
     scale_true_reward: bool = False
+    # evaluation horizon in steps (None: the env's own)
     max_episode_steps: int | None = bounded(None, ge=MIN_EVALUATION_STEPS,
                                             why="(a shorter evaluation measures next to nothing)")
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -304,68 +306,8 @@ def preset(name: str, task_name: str) -> ExperimentConfig:
 
 def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
     """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
-    data = _apply_overrides(preset_values(preset_name, task_name), overrides)
+    data = apply_overrides(preset_values(preset_name, task_name), overrides, section_types())
     return _experiment_from_dict(data, defaults=True)
-
-
-def _split_override(item: str) -> tuple[str, str]:
-    """``"section.field=value"`` -> ``("section.field", "value")``, stripped."""
-    key, sep, raw = item.partition("=")
-    key, raw = key.strip(), raw.strip()
-    if not sep or not key:
-        raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
-    return key, raw
-
-
-def parameters(config: ExperimentConfig, overrides: typing.Iterable[str]) -> dict[str, Any]:
-    """``section.field -> value`` of every field ``overrides`` set, read from ``config`` (the one they resolved
-    into), so typed as the config holds it (int, float, bool, str or None; a tuple as its comma-joined text):
-    the parameter columns of a run (:data:`genil.infra.results.PARAMETERS_FILE`)."""
-    values: dict[str, Any] = {}
-    for item in overrides:
-        key, _ = _split_override(item)
-        value: Any = config
-        for name in key.split("."):
-            value = getattr(value, name)
-        values[key] = ",".join(str(v) for v in value) if isinstance(value, tuple) else value
-    return dict(sorted(values.items()))
-
-
-def _apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str]) -> dict[str, Any]:
-    """Apply ``section.field=value`` (or ``section.sub.field=value``) strings to a config dict (a new one).
-
-    Values are parsed by the field's annotated type: int, float, bool
-    (true/false/1/0), str, ``None``/``none`` for optional fields, and
-    comma-separated tuples. Unknown names raise :class:`ConfigError`.
-    """
-    data = copy.deepcopy(data)
-    sections = section_types()
-    given: dict[str, str] = {}
-    for item in overrides:
-        key, raw = _split_override(item)
-        if key in given:  # which one wins would depend on the order, and the variant label hides it
-            raise ConfigError(f"override {key} is given twice ({given[key]!r} and {raw!r}); give it once")
-        given[key] = raw
-        path = key.split(".")
-        if path[0] not in sections:
-            raise ConfigError(f"override {key!r}: config has no section {path[0]!r} (sections: {', '.join(sections)})")
-        if len(path) == 1:
-            raise ConfigError(f"override {key!r}: {path[0]!r} is a section; name a field, e.g. {path[0]}.<field>=value")
-        cls: Any = sections[path[0]]
-        node = data.setdefault(path[0], {})
-        for depth, name in enumerate(path[1:], start=1):
-            hints = typing.get_type_hints(cls)
-            if name not in hints:
-                known = ", ".join(f.name for f in dataclasses.fields(cls))
-                raise ConfigError(f"override {key!r}: {'.'.join(path[:depth])} has no field {name!r} (fields: {known})")
-            if depth == len(path) - 1:
-                node[name] = parse_value(raw, hints[name], key)
-            else:
-                cls = hints[name]
-                if not dataclasses.is_dataclass(cls):
-                    raise ConfigError(f"override {key!r}: {name!r} is a value, not a section")
-                node = node.setdefault(name, {})
-    return data
 
 
 KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False, "termination": "cut"}

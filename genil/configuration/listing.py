@@ -20,12 +20,7 @@ from functools import cache
 from typing import Any
 
 from genil.configuration.config import ExperimentConfig
-from genil.infra.checks import _describe as _kind
-
-def describe_kind(hint, metadata):
-    import types, typing
-    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint)
-    return _kind(hint, metadata, optional)
+from genil.infra.checks import describe_kind
 
 MEANING_CHARACTERS = 110
 """A meaning longer than this is cut at a word and ends in an ellipsis."""

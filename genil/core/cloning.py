@@ -31,11 +31,11 @@ from genil.infra.seeding import child_seed
 class BCConfig:
     """Behaviour cloning (the ``bc`` section: the BC baseline, and D-REX's first step)."""
 
-    hidden_size: int = bounded(256, ge=1)
-    n_hidden_layers: int = bounded(2, ge=1)
-    epochs: int = bounded(50, ge=1)
-    batch_size: int = bounded(64, ge=1)
-    learning_rate: float = bounded(1e-3, gt=0)
+    hidden_size: int = bounded(256, ge=1)  # units per hidden layer (MuJoCo MLP)
+    n_hidden_layers: int = bounded(2, ge=1)  # hidden layers (MuJoCo MLP)
+    epochs: int = bounded(50, ge=1)  # passes over the demos
+    batch_size: int = bounded(64, ge=1)  # transitions per optimiser step
+    learning_rate: float = bounded(1e-3, gt=0)  # Adam
 
     def __post_init__(self) -> None:
         check_fields(self, "bc")

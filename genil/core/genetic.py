@@ -46,13 +46,14 @@ class GeneticSelectionError(ConfigError):
 class GeneticConfig:
     """GA hyper-parameters (paper values as defaults); ``R = n_ranks``, ``K = n_offspring``."""
 
-    n_offspring: int = bounded(12, ge=1)
-    n_ranks: int = bounded(6, ge=2)
-    crossover_step: int = bounded(9, ge=1)
-    p_crossover: float = bounded(0.9, ge=0, le=1)
-    p_mutation: float = bounded(0.05, ge=0, le=1)
+    n_offspring: int = bounded(12, ge=1)  # K, offspring kept (paper: 12)
+    n_ranks: int = bounded(6, ge=2)  # R, rank levels between the bad (0) and good (R - 1) demo
+    crossover_step: int = bounded(9, ge=1)  # longest crossover block, in steps (paper: < 10)
+    p_crossover: float = bounded(0.9, ge=0, le=1)  # probability that a pair of parents is crossed
+    p_mutation: float = bounded(0.05, ge=0, le=1)  # per-state probability of a mutation
+    # h: an offspring whose mean rank lies in [k - h, k + h] fills interval k
     interval_halfwidth: float = bounded(0.25, gt=0, le=0.5, why="(so that the intervals [k - h, k + h] do not overlap)")
-    max_attempts: int = bounded(20000, ge=1)
+    max_attempts: int = bounded(20000, ge=1)  # offspring drawn before an unfilled interval is an error
 
     def __post_init__(self) -> None:
         check_fields(self, "genetic")

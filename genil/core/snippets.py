@@ -48,10 +48,10 @@ class SnippetConfig:
     terminated trajectory continues in an absorbing state of reward 0; see the module docstring).
     """
 
-    n_pairs: int = bounded(5000, ge=MIN_PAIRS, why="(so that pairs are left for training and for the held-out accuracy)")
-    min_length: int = bounded(100, ge=1)
-    max_length: int = bounded(300, ge=1)
-    progress_constraint: bool = False
+    n_pairs: int = bounded(5000, ge=MIN_PAIRS, why="(so that pairs are left for training and for the held-out accuracy)")  # pairs sampled
+    min_length: int = bounded(100, ge=1)  # shortest snippet, in steps
+    max_length: int = bounded(300, ge=1)  # longest snippet, in steps
+    progress_constraint: bool = False  # T-REX's Atari rule: the better snippet starts no earlier
     termination: Literal["cut", "absorbing"] = "cut"
 
     def __post_init__(self) -> None:

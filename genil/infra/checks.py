@@ -87,6 +87,19 @@ def _in_bounds(value: Any, metadata: typing.Mapping[str, Any]) -> bool:
     return within and (choices is None or value in choices)
 
 
+def describe_kind(hint: Any, metadata: typing.Mapping[str, Any]) -> str:
+    """What a field annotated ``hint`` with :func:`bounded` ``metadata`` takes, worded as its error states it
+    (``an integer >= 1``, ``one of cut, absorbing``, ``a tuple, each a finite number in [0, 1]``)."""
+    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint)
+    if optional:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    if typing.get_origin(hint) is tuple:
+        return "a tuple, each " + describe_kind(typing.get_args(hint)[0], metadata) + (" (or None)" if optional else "")
+    if typing.get_origin(hint) is typing.Literal:
+        hint, metadata = str, {**metadata, "choices": typing.get_args(hint)}
+    return _describe(hint, metadata, optional)
+
+
 def _describe(hint: Any, metadata: typing.Mapping[str, Any], optional: bool) -> str:
     kind = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}.get(hint, str(hint))
     choices = metadata.get("choices")

@@ -11,7 +11,7 @@ is ``cuda`` where torch sees a CUDA GPU, else ``cpu``; ``cuda`` without one is a
 The device is an execution setting, like the torch threads: recorded beside every run (``device``
 in ``config.json``, ``hardware`` in ``environment.json``) and on every tidy row (the ``device``
 column), never part of a run key, so a run has one cache directory whatever computed it. Its
-numbers do depend on it, as they depend on the CPU model (see the README, "What reproduces where").
+numbers do depend on it, as they depend on the CPU model (see docs/reproducibility.md, "What reproduces where").
 On the CPU nothing moves: every tensor stays where it was made.
 
 The setting lives in the environment variable :data:`DEVICE_VARIABLE` (the command line's

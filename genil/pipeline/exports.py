@@ -6,7 +6,7 @@
 stored) and a ``manifest.json`` naming each file's role, checkpoint, episode and whether it
 terminated (see :mod:`genil.pipeline.imports`). ``demos import --from DIR`` on any machine then stores the
 same arrays, so runs there learn from the exact demos behind the exporting machine's rows
-(demonstrators retrained on another CPU differ; see the README, "What reproduces where").
+(demonstrators retrained on another CPU differ; see docs/reproducibility.md, "What reproduces where").
 
 Only a cached set is exported: training a missing demonstrator here would export this machine's
 demonstrator under the preset's name, which is not what a shared set promises. The folder must be

@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from genil.configuration.config import ExperimentConfig, parameters
+from genil.configuration.config import ExperimentConfig
+from genil.configuration.overrides import parameters
 from genil.core.data import DemoSet
 from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED
 from genil.infra.results import (
