@@ -181,9 +181,10 @@ def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos, halfcheetah_de
     results = tmp_path_factory.mktemp("smoke_results")
     figures = tmp_path_factory.mktemp("smoke_figures")
     specs = expand(["halfcheetah"], ["genil", "trex", "drex", "bc"], [0, 1], "smoke")
-    run_grid(specs, GridOptions(stage="all", results_dir=results, cache_dir=cache_dir, quiet=True))
+    # Two worker processes: the suite's machine has two cores, and a cell's rows do not depend on the jobs.
+    run_grid(specs, GridOptions(stage="all", results_dir=results, cache_dir=cache_dir, quiet=True), jobs=2)
     argv = ["--steps", "3", "9", "--seeds", "0", "1", "--results-dir", str(results), "--cache-dir", str(cache_dir),
-            "--quiet"]
+            "--jobs", "2", "--quiet"]
     assert crossover_size.main(argv) == 0
     assert figures_main(["figure4", "--preset", "smoke", "--results-dir", str(results), "--out", str(figures)]) == 0
     return SmokeResults(results, cache_dir, argv, figures)
