@@ -141,7 +141,7 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from genil.views.reports import write_comparison
+    from genil.views.comparison import write_comparison
 
     if args.plan is not None:
         from genil.views.analysis_plan import default_plan_path, load_plan, write_plan_report

@@ -24,8 +24,9 @@ from genil.pipeline.demos import (
 )
 from genil.pipeline.grid import expand
 from genil.pipeline.rollouts import ppo_class
+from genil.views.comparison import write_comparison
 from genil.views.leaderboard import write_leaderboard
-from genil.views.reports import unit_means, write_comparison
+from genil.views.reports import unit_means
 
 TINY = ("demos.updates=8", "demos.checkpoint_every=2", "demos.bad_checkpoint=2", "demos.good_checkpoint=4",
         "demos.unseen_checkpoints=0,6,8", "demos.max_episode_steps=40", "demos.ppo.n_steps=64", "demos.normalize=true")

@@ -30,8 +30,8 @@ from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_runs, read_table, tab
 from genil.pipeline.imports import imported_dir
 from genil.pipeline.run_spec import RunSpec, resolve_run
 from genil.pipeline.runner import execute
+from genil.views.comparison import write_comparison
 from genil.views.leaderboard import write_leaderboard
-from genil.views.reports import write_comparison
 
 ROOT = Path(__file__).resolve().parent.parent
 FIXTURE = ROOT / "tests" / "data" / "halfcheetah_smoke_demos.npz"

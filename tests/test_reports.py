@@ -13,8 +13,9 @@ from genil.cli import main
 from genil.estimators.stats import iqm
 from genil.infra.errors import DataError
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+from genil.views.comparison import comparison_paths, write_comparison
 from genil.views.leaderboard import write_leaderboard
-from genil.views.reports import comparison_paths, fmt, write_comparison
+from genil.views.reports import fmt
 
 ROOT = Path(__file__).resolve().parent.parent
 
