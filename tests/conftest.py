@@ -184,8 +184,8 @@ def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos, halfcheetah_de
     # Two worker processes: the suite's machine has two cores, and a cell's rows do not depend on the jobs.
     run_grid(specs, GridOptions(stage="all", results_dir=results, cache_dir=cache_dir, quiet=True), jobs=2)
     argv = ["--steps", "3", "9", "--seeds", "0", "1", "--results-dir", str(results), "--cache-dir", str(cache_dir),
-            "--jobs", "2", "--quiet"]
-    assert crossover_size.main(argv) == 0
+            "--quiet"]
+    assert crossover_size.main([*argv, "--jobs", "2"]) == 0  # the tests' reruns are cached: one process is quicker
     assert figures_main(["figure4", "--preset", "smoke", "--results-dir", str(results), "--out", str(figures)]) == 0
     return SmokeResults(results, cache_dir, argv, figures)
 
