@@ -177,6 +177,7 @@ GRID = ["--tasks", "halfcheetah", "--methods", "genil", "trex", "--seeds", "0", 
         "--stage", "extrapolation", *FAST]
 
 
+@pytest.mark.slow  # the local-launcher test below runs two grid workers on one PostgreSQL study too
 def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, tmp_path, capsys, processes):
     url = postgres.database("grid_two")
     results = tmp_path / "results"

@@ -298,6 +298,7 @@ def test_sweep_command_writes_trial_table_heldout_and_summary(sweep_cache, tmp_p
     assert "seeds: study has [0, 1]" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the local-launcher sweep test runs two workers on one study too
 def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path, processes):
     """Two workers started at once on the default embedded SQLite storage (the journal is tested below)."""
     results = tmp_path / "results"
@@ -318,6 +319,7 @@ def test_two_workers_share_one_sqlite_study(sweep_cache, tmp_path, processes):
     assert table["state"].isin(["COMPLETE", "PRUNED"]).sum() == 4
 
 
+@pytest.mark.slow  # test_postgres kills a sweep worker on the cluster's storage too
 def test_killed_worker_loses_only_its_running_trial(sweep_cache, tmp_path, processes):
     # Own run cache (the demos are shared): trials that earlier tests already ran would finish from
     # the cache in milliseconds, and the kill below would land after the trial it aimed at had ended.
