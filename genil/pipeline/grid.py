@@ -172,12 +172,8 @@ def unrecorded(runs: list[RunContext], options: GridOptions, jobs: int) -> list[
     demo_sets = prepare_demos(runs, options, jobs)
     trained = [(run, demo_set) for run, demo_set in zip(runs, demo_sets, strict=True) if demo_set is not None]
     check_demo_sets_match([r for r, _ in trained], [d for _, d in trained], options.results_dir)
-    stages = [options.stage_of(run.spec, selected_device()) for run in runs]
-    done = [False] * len(runs)
-    for stage in sorted(set(stages)):  # a cell whose policy stage needs a GPU is recorded by its extrapolation rows
-        chosen = [i for i, s in enumerate(stages) if s == stage]
-        for i, recorded in zip(chosen, recorded_runs([runs[i] for i in chosen], stage, options.results_dir), strict=True):
-            done[i] = recorded
+    # A cell whose policy stage needs a GPU this machine lacks is recorded by its extrapolation rows.
+    done = recorded_runs(runs, [options.stage_of(run.spec, selected_device()) for run in runs], options.results_dir)
     make_log(quiet=options.quiet)(f"--skip-recorded: {sum(done)} of {len(runs)} cells are in {options.results_dir}; "
                                   f"running the other {len(runs) - sum(done)}")
     return [run for run, recorded in zip(runs, done, strict=True) if not recorded]

@@ -40,24 +40,23 @@ def _expected(stage: str, models: int) -> set[tuple[int, str]]:
     return {(trial, metric) for trial in range(models) for metric in POLICY_METRICS}
 
 
-def recorded_runs(runs: Sequence[RunContext], stage: str, results_dir: Path) -> list[bool]:
-    """Per cell of ``runs`` (resolved): whether its whole record for ``stage`` is in ``results_dir``'s tables
-    (see the module docstring). A cell's models are ``policy.n_models``, or as many as its method's other cells
-    on that task have when fewer (BC evaluates its one policy)."""
+def recorded_runs(runs: Sequence[RunContext], stages: Sequence[str], results_dir: Path) -> list[bool]:
+    """Per cell of ``runs`` (resolved): whether its whole record for its stage (``stages``, one per cell) is in
+    ``results_dir``'s tables (see the module docstring). A cell's models are ``policy.n_models``, or as many as its
+    method's other cells of that stage on that task have when fewer (BC evaluates its one policy)."""
     if not runs:
         return []
     table = read_table(table_path(results_dir, runs[0].spec.preset), RUN_COLUMNS)
-    wanted = "extrapolation" if stage == "extrapolation" else "policy"
-    rows = table[table["stage"] == wanted]
     held: dict[tuple, set[tuple[int, str]]] = {}
-    for row in rows.itertuples(index=False):
-        held.setdefault(tuple(getattr(row, c) for c in RUN_IDENTITY), set()).add((int(row.trial), row.metric))
-    most = rows.groupby(["task", "method"])["trial"].max().to_dict() if len(rows) else {}
+    for row in table.itertuples(index=False):
+        held.setdefault((row.stage, *(getattr(row, c) for c in RUN_IDENTITY)), set()).add((int(row.trial), row.metric))
+    most = table.groupby(["stage", "task", "method"])["trial"].max().to_dict() if len(table) else {}
     complete = []
-    for run in runs:
+    for run, stage in zip(runs, stages, strict=True):
+        wanted = "extrapolation" if stage == "extrapolation" else "policy"
         identity = run_identity(run.spec, run.key)
-        models = min(run.config.policy.n_models, int(most.get((run.spec.task, run.spec.method), 0)) + 1)
-        complete.append(_expected(wanted, models) <= held.get(tuple(identity[c] for c in RUN_IDENTITY), set()))
+        models = min(run.config.policy.n_models, int(most.get((wanted, run.spec.task, run.spec.method), 0)) + 1)
+        complete.append(_expected(wanted, models) <= held.get((wanted, *(identity[c] for c in RUN_IDENTITY)), set()))
     return complete
 
 
