@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING
 import pandas as pd
 
 from genil.cli import guarded
-from genil.configuration.arguments import (
+from genil.cli.arguments import (
     DEMONSTRATOR_SEED,
     Parser,
     add_overrides,
@@ -35,13 +35,13 @@ from genil.configuration.arguments import (
     default_cache,
     whole_number,
 )
-from genil.configuration.variants import variant_label
 from genil.infra.errors import DataError
 from genil.infra.results import PARAMETERS_FILE, UNIT, describe_available, read_parameters, table_path, with_parameters
+from genil.runs.variants import variant_label
 from genil.views.reports import load_metric
 
 if TYPE_CHECKING:
-    from genil.pipeline.run_spec import RunSpec
+    from genil.runs.run_spec import RunSpec
 
 DEFAULT_STEPS = (1, 3, 9, 27)
 FIELD = "genetic.crossover_step"
@@ -54,7 +54,7 @@ def specs(tasks: Sequence[str], steps: Sequence[int], seeds: Sequence[int], pres
     """GenIL cells of the grid: per step the override ``genetic.crossover_step=K`` plus ``overrides`` (given to
     every step; together they are the rows' variant label; :func:`per_seed` reads K from the runs' parameter
     column). ``demo_seeds``: demonstrators crossed with ``seeds`` (None: seed s on demonstrator s mod n)."""
-    from genil.pipeline.grid import (  # here, not at the top: Figure 4 imports this module and must not import torch
+    from genil.runs.grid import (  # here, not at the top: Figure 4 imports this module and must not import torch
         check_unique,
         expand,
     )
@@ -114,7 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def run() -> int:
         import torch
 
-        from genil.pipeline.grid import GridOptions, run_grid
+        from genil.runs.grid import GridOptions, run_grid
 
         args = build_parser().parse_args(argv)
         torch.set_num_threads(max(1, args.torch_threads))

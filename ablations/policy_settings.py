@@ -39,7 +39,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from genil.cli import guarded
-from genil.configuration.arguments import (
+from genil.cli.arguments import (
     DEFAULT_RESULTS,
     Parser,
     add_cache_dir,
@@ -50,11 +50,11 @@ from genil.configuration.arguments import (
     add_tasks,
     default_cache,
 )
-from genil.configuration.variants import variant_label
 from genil.estimators.stats import iqm
 from genil.infra.results import UNIT, load_runs
 from genil.infra.store import write_text
-from genil.pipeline.grid import GridOptions, expand, run_grid
+from genil.runs.grid import GridOptions, expand, run_grid
+from genil.runs.variants import variant_label
 from genil.views.reports import fmt, markdown_table, order_methods, order_tasks, provenance, unit_means
 
 _DEMONSTRATOR_PPO = ("policy.n_envs=4", "policy.ppo.n_steps=512", "policy.ppo.gamma=0.99", "policy.ppo.gae_lambda=0.95",

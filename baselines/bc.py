@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.cloning import BCConfig, train_bc
 from genil.core.data import Demonstrations
 from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.methods.base import LearnedPolicy
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 class BC:

@@ -14,10 +14,11 @@ D-REX needs actions (for BC) and environment interaction (for the rollouts).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.cloning import BCConfig, train_bc
 from genil.core.data import Demonstrations
 from genil.core.ranking import RankedSet
@@ -27,10 +28,7 @@ from genil.infra.errors import require
 from genil.infra.progress import Log
 from genil.infra.seeding import child_seed
 from genil.methods.base import LearnedReward, learn_reward
-from genil.pipeline.rollouts import record_episodes
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
+from genil.rl.rollouts import record_episodes
 
 
 @dataclass(frozen=True)

@@ -7,17 +7,13 @@ learned reward) and evaluation as every reward method; only the reward differs.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.data import StateOnlyDemos
 from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.methods.base import TrueReward
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 class Oracle:

@@ -9,10 +9,9 @@ like any learned reward.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.data import StateOnlyDemos
 from genil.core.reward.model import RewardModel
 from genil.core.reward.nets import make_reward_net
@@ -20,9 +19,6 @@ from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.infra.seeding import child_seed
 from genil.methods.base import LearnedReward
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 class RandomReward:

@@ -7,18 +7,14 @@ GenIL. Observation only.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.data import StateOnlyDemos
 from genil.core.ranking import RankedSet
 from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.methods.base import LearnedReward, learn_reward
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 class TREX:

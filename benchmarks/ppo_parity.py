@@ -66,9 +66,9 @@ POINTS = {"25 % (update 60)": 60, "50 % (update 120)": 120, "100 % (update 240)"
 
 def arm_keys(task: str, backend: str, demonstrators) -> set[str]:
     """The demos keys of ``task``'s ``small`` demonstrators ``demonstrators`` trained with PPO ``backend``."""
-    from genil.configuration.config import resolve_config
     from genil.core.tasks import get_task
-    from genil.pipeline.demos import demos_key
+    from genil.demos.training import demos_key
+    from genil.methods.registry import resolve_config
 
     config = resolve_config("small", task, [f"demos.ppo.backend={backend}"]).demos
     return {demos_key(get_task(task), config, int(d)) for d in demonstrators}

@@ -36,9 +36,9 @@ def _train(task_name: str, backend: str, queue) -> None:
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from genil.configuration.config import preset
     from genil.core.tasks import get_task
-    from genil.pipeline.rollouts import make_ppo
+    from genil.methods.registry import preset
+    from genil.rl.ppo import make_ppo
 
     torch.set_num_threads(1)
     task = get_task(task_name)

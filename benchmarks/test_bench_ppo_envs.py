@@ -21,9 +21,9 @@ import time
 import pytest
 import torch
 
-from genil.configuration.config import preset
 from genil.core.tasks import get_task
-from genil.pipeline.rollouts import make_ppo
+from genil.methods.registry import preset
+from genil.rl.ppo import make_ppo
 
 TASK = "halfcheetah"
 STEPS_PER_UPDATE = 2048

@@ -1,6 +1,6 @@
 """PPO on the learned reward vs PPO on the true reward, side by side (HalfCheetah, MLP reward net).
 
-Target (issue 4, item 3): PPO through :class:`genil.pipeline.rl.LearnedRewardVecEnv`
+Target (issue 4, item 3): PPO through :class:`genil.rl.policy_training.LearnedRewardVecEnv`
 runs at >= 0.9x the env-steps/s of PPO on the true reward. Both runs use the
 same PPO settings (the ``small`` preset's MuJoCo policy config, which is what
 CPU reproductions run; 1 env as there, and 8 envs, where one batched reward
@@ -36,12 +36,12 @@ import numpy as np
 import pytest
 import torch
 
-from genil.configuration.config import preset
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
-from genil.pipeline.learned_reward_env import LearnedRewardVecEnv
-from genil.pipeline.rl import train_policy
+from genil.methods.registry import preset
+from genil.rl.learned_reward_env import LearnedRewardVecEnv
+from genil.rl.policy_training import train_policy
 
 TASK = "halfcheetah"
 STEPS = 8192  # env steps per PPO run (updates x n_envs x n_steps, n_steps = 1024)

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from genil.cli import guarded
-from genil.configuration.arguments import Parser, add_preset, add_results_dir
+from genil.cli.arguments import Parser, add_preset, add_results_dir
 from genil.infra.errors import DataError
 from paper_figures import demonstrators, figure3, figure4, figure5, table1
 

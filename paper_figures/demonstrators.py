@@ -14,21 +14,21 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 
+from genil.demos import demonstrator_table
 from genil.infra.errors import DataError
-from genil.pipeline import demonstrators
 from genil.views.reports import order_tasks
 from paper_figures import style
 
 
 def draw(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None) -> list[Path]:
     """Write ``demonstrators_<task>.png`` and ``.pdf`` per task into ``out_dir``; returns the paths."""
-    table = demonstrators.load(results_dir, preset)
+    table = demonstrator_table.load(results_dir, preset)
     if tasks:
         table = table[table["task"].isin(tasks)]
     if table.empty:
         raise DataError(f"no demonstrator rows for preset {preset!r} under {results_dir}; "
                         f"run `python -m genil demos --task T --preset {preset}` first")
-    rooms = demonstrators.summary(table).set_index(["task", "demos_key", "demonstrator"])["room_above_good"]
+    rooms = demonstrator_table.summary(table).set_index(["task", "demos_key", "demonstrator"])["room_above_good"]
     style.apply()
     paths: list[Path] = []
     for task in order_tasks(table["task"]):

@@ -9,7 +9,7 @@ demo pair); the legend gives the mean over seeds of the unseen-trajectory
 Spearman, Kendall and length-controlled partial Spearman correlations, and
 the beyond-demo metrics (:func:`genil.core.metrics.beyond_demo_metrics`): how
 the trajectories above the good demo and below the bad demo are ranked.
-The dashed line is y = x. Reward probes (:mod:`genil.pipeline.probes`, where the
+The dashed line is y = x. Reward probes (:mod:`genil.rl.probes`, where the
 points table has them) are drawn as black markers on the same scale, which
 they may leave: a probe above the good demo's height is a rollout the learned
 reward prefers to the good demo.

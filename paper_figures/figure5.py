@@ -33,8 +33,8 @@ from matplotlib.ticker import FuncFormatter
 from genil.estimators.nested import t_interval
 from genil.infra.errors import DataError
 from genil.infra.results import POINT_COLUMNS, POINTS_FILE, RUN_IDENTITY, read_table, table_path
-from genil.pipeline.curves import CURVES_FILE
-from genil.pipeline.curves import load_curves as stored_curves
+from genil.rl.curves import CURVES_FILE
+from genil.rl.curves import load_curves as stored_curves
 from genil.views.reports import order_methods, order_tasks, select, unit_columns
 from paper_figures import style
 

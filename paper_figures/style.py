@@ -31,7 +31,7 @@ PROBE_STYLES = {
     "probe_alternating": dict(color="0.15", marker="1", label="probe: max-magnitude alternating"),
     "probe_noop": dict(color="0.15", marker="x", label="probe: no-op"),
 }
-"""Figure 3: reward probes (genil.pipeline.probes), by points-table role; unfilled black markers."""
+"""Figure 3: reward probes (genil.rl.probes), by points-table role; unfilled black markers."""
 RETURN_COLOR = PALETTE[0]
 """Figure 4: mean return and its band (blue, as in the paper)."""
 SPREAD_COLOR = PALETTE[3]

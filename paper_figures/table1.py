@@ -24,12 +24,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.configuration.arguments import DEFAULT_RESULTS
-from genil.configuration.registry import CALIBRATION
 from genil.core.tasks import get_task
 from genil.estimators.paired import demonstrator_means, nesting
 from genil.infra.results import load_runs, table_path
-from genil.infra.store import write_text
+from genil.infra.store import DEFAULT_RESULTS, write_text
+from genil.methods.registry import CALIBRATION
 from genil.views.reports import (
     MISSING,
     SCORE,

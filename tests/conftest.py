@@ -16,10 +16,10 @@ import pandas as pd
 import pytest
 import torch
 
-from genil.configuration.config import preset
+from genil.demos.training import load_or_create_demos, make_demo_sets
 from genil.infra.progress import make_log
-from genil.pipeline.demos import load_or_create_demos
-from genil.pipeline.grid import make_demo_sets
+from genil.methods.registry import preset
+from tools import regression_guard as guard
 
 torch.set_num_threads(1)
 # The suite checks the CPU path, determinism bit for bit included, on a GPU machine too (benchmarks/gpu_check.sh
@@ -131,10 +131,15 @@ def cache_copy(cache_dir, tmp_path):
 
 @pytest.fixture(scope="session")
 def halfcheetah_demo_pair(cache_dir):
-    """The real smoke-preset HalfCheetah demo sets of demonstrators 0 and 1, trained at once in two worker
-    processes (~1.5 minutes on 2 cores; the suite needs both)."""
+    """The smoke-preset HalfCheetah demo sets of demonstrators 0 and 1: real PPO demonstrators, committed as the
+    fixtures ``halfcheetah_smoke`` and ``halfcheetah_smoke_1`` (tests/data/manifest.json) and put where the demo
+    cache expects them, so the suite does not spend ~4 CPU-minutes training them (test_demos.py and
+    test_demonstrators.py train demonstrators). Their checkpoints are not committed: a test that needs them trains
+    its own demonstrator."""
+    for name in ("halfcheetah_smoke", "halfcheetah_smoke_1"):
+        guard.seeded_cache(name, cache_dir)
     config = preset("smoke", "halfcheetah")
-    return tuple(make_demo_sets([(config, 0), (config, 1)], cache_dir, jobs=2, quiet=True))
+    return tuple(make_demo_sets([(config, 0), (config, 1)], cache_dir, quiet=True))
 
 
 @pytest.fixture(scope="session")
@@ -175,7 +180,7 @@ def smoke_results(tmp_path_factory, cache_dir, halfcheetah_demos, halfcheetah_de
     ~30 s beyond the demo fixture (step 9 is the preset's own value, so those cells are cached).
     """
     from ablations import crossover_size
-    from genil.pipeline.grid import GridOptions, expand, run_grid
+    from genil.runs.grid import GridOptions, expand, run_grid
     from paper_figures.__main__ import main as figures_main
 
     results = tmp_path_factory.mktemp("smoke_results")

@@ -20,24 +20,24 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import regression_guard as guard
 from test_imports import write_folder
 from test_reliability import TASK, workspace
 
 from ablations import sweep
 from genil.cli import main
-from genil.configuration.config import preset, resolve_config
-from genil.configuration.variants import register_variant
 from genil.core.data import DemoSet, StateOnlyDemos, Trajectory
 from genil.core.tasks import get_task
+from genil.demos.importers import import_demos, imported_dir
 from genil.infra.errors import GenilError
 from genil.infra.progress import make_log
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, read_table, table_path, upsert
 from genil.infra.store import file_sha256
 from genil.methods.genil import GenIL
-from genil.pipeline.imports import import_demos, imported_dir
-from genil.pipeline.runner import check_horizon
+from genil.methods.registry import preset, resolve_config
+from genil.runs.runner import check_horizon
+from genil.runs.variants import register_variant
 from paper_figures.__main__ import main as figures_main
+from tools import regression_guard as guard
 
 
 def _edit_demo_file(source: Path, target: Path, edit: Callable[[dict, dict], None]) -> Path:
@@ -238,7 +238,7 @@ BAD_INPUTS = [
                                                rewards_2=lambda x: x[:0]))),
     BadInput("trajectories shorter than the snippet length", r"snippets\.min_length 5000 is longer than all but 0 of the 14 trajectories",
              cli=[*RUN, "--set", "snippets.min_length=5000", "--set", "snippets.max_length=5000"]),
-    BadInput("unknown task", r"unknown task 'walker2d'", cli=["run", "--task", "walker2d", "--method", "genil"]),
+    BadInput("unknown task", r"unknown task 'humanoid'", cli=["run", "--task", "humanoid", "--method", "genil"]),
     BadInput("unknown method", r"unknown method 'gail'", cli=["run", "--task", TASK, "--method", "gail"]),
     BadInput("unknown preset", r"unknown preset 'tiny'; choose one of: smoke, small, paper",
              cli=["run", "--task", TASK, "--method", "genil", "--preset", "tiny"]),

@@ -56,11 +56,11 @@ def test_module_entry_point_reports_errors_without_traceback(tmp_path):
 
 
 def test_argument_names_match_the_registries():
-    from genil.configuration.arguments import STAGES, TASK_NAMES
-    from genil.core.tasks import TASKS
-    from genil.pipeline.runner import STAGES as RUN_STAGES
+    from genil.cli.arguments import STAGES
+    from genil.core.tasks import PAPER_TASKS, TASKS
+    from genil.runs.runner import STAGES as RUN_STAGES
 
-    assert TASK_NAMES == tuple(TASKS) and STAGES is RUN_STAGES
+    assert set(PAPER_TASKS) <= set(TASKS) and STAGES is RUN_STAGES
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -97,7 +97,7 @@ def test_counts_and_seeds_out_of_range_are_one_error_before_anything_runs(argv, 
 def test_every_spelling_of_one_configuration_gets_one_label(overrides, labels):
     """Without --variant a cell's label is made from the parsed changes its method reads, so one config hash
     has one label; a method's cells keep only the overrides of sections it reads."""
-    from genil.pipeline.grid import expand
+    from genil.runs.grid import expand
 
     specs = expand(["halfcheetah"], list(labels), [0], "smoke", overrides)
     assert {s.method: s.variant for s in specs} == labels
@@ -111,7 +111,7 @@ def test_every_spelling_of_one_configuration_gets_one_label(overrides, labels):
 
 def test_the_cache_variable_is_refused_when_empty_and_its_tilde_expanded(monkeypatch, tmp_path, capsys):
     from genil.cli import main
-    from genil.configuration.arguments import default_cache
+    from genil.cli.arguments import default_cache
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("GENIL_CACHE_DIR", "")
@@ -157,7 +157,8 @@ def _leaves(data: dict, prefix: str = "") -> dict:
 
 
 def test_config_lists_every_field_with_its_type_default_and_the_presets_value(capsys):
-    from genil.configuration.config import resolve_config, to_dict
+    from genil.configuration.config import to_dict
+    from genil.methods.registry import resolve_config
 
     assert main(["config", "--preset", "small", "--task", "hopper", "--set", "genetic.crossover_step=3"]) == 0
     out = capsys.readouterr().out

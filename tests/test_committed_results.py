@@ -15,8 +15,8 @@ import pandas as pd
 import pytest
 
 from genil.cli import main as genil_main
-from genil.pipeline.curves import load_curves
-from genil.pipeline.demonstrators import room_ratio
+from genil.demos.demonstrator_table import room_ratio
+from genil.rl.curves import load_curves
 from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
 

@@ -2,10 +2,10 @@ import dataclasses
 
 import pytest
 
-from genil.configuration.config import ExperimentConfig, preset, resolve_config
-from genil.configuration.registry import PRESETS
+from genil.configuration.presets import PRESETS
 from genil.core.tasks import TASKS
 from genil.infra.errors import ConfigError, GenilError
+from genil.methods.registry import config_from_dict, preset, resolve_config
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -13,7 +13,7 @@ from genil.infra.errors import ConfigError, GenilError
 def test_every_preset_resolves_for_every_task_and_round_trips(name, task):
     config = preset(name, task)
     assert config.preset == name and config.task == task
-    assert ExperimentConfig.from_dict(config.to_dict()) == config
+    assert config_from_dict(config.to_dict()) == config
     demos = config.demos
     unseen = set(demos.unseen_checkpoints)
     assert min(unseen) < demos.bad_checkpoint and max(unseen) > demos.good_checkpoint, "unseen must bracket the demos"
@@ -89,11 +89,11 @@ def test_stored_config_must_be_complete_and_known():
     data = preset("smoke", "hopper").to_dict()
     data["genetic"]["extra"] = 1
     with pytest.raises(ConfigError, match="unknown field"):
-        ExperimentConfig.from_dict(data)
+        config_from_dict(data)
     data = preset("smoke", "hopper").to_dict()
     del data["reward"]
     with pytest.raises(ConfigError, match="missing field 'reward'"):
-        ExperimentConfig.from_dict(data)
+        config_from_dict(data)
 
 
 def test_a_config_survives_pickling_for_worker_processes():

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from genil.configuration.config import preset
 from genil.core.data import DemoSet
-from genil.pipeline import demonstrators
-from genil.pipeline.demo_archive import archive_dir
+from genil.demos import demonstrator_table
+from genil.demos.archive import archive_dir
+from genil.methods.registry import preset
 from genil.views.analysis_plan import load_plan
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -17,19 +17,19 @@ RESULTS, PRESET = ROOT / "results" / "confirmatory2", "small"
 
 def test_recorded_demonstrators_are_planned_archived_and_pass_the_rule():
     plan = load_plan(RESULTS / PRESET / "analysis.toml")
-    table = demonstrators.load(RESULTS, PRESET)
+    table = demonstrator_table.load(RESULTS, PRESET)
     assert set(table["task"]) <= set(plan.tasks) and len(table), "the run's demonstrators are recorded"
     archived = {(p.parent.name, p.stem): p for p in archive_dir(RESULTS, PRESET).glob("*/*.npz")}
     for (task, demonstrator), rows in table.groupby(["task", "demonstrator"]):
         config = preset(PRESET, str(task)).demos
         (key,) = set(rows["demos_key"])
         assert (task, key) in archived, f"{task} demonstrator {demonstrator} is archived beside its rows"
-        now = demonstrators.demonstrator_rows(PRESET, DemoSet.load(archived[(task, key)]), config, int(demonstrator),
+        now = demonstrator_table.demonstrator_rows(PRESET, DemoSet.load(archived[(task, key)]), config, int(demonstrator),
                                               key, "")
         merged = rows.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
         assert len(merged) == len(rows) == len(now) and (merged["true_return"] == merged["true_return_archived"]).all()
         bad, good = (float(rows.loc[rows["role"] == role, "true_return"].iloc[0]) for role in ("bad", "good"))
         best = float(rows.loc[rows["role"] == "unseen", "true_return"].max())
         if int(demonstrator) in plan.demonstrators_of(str(task)):  # a planned demonstrator passes the rule
-            assert bad < good and demonstrators.room_ratio(best, good) >= config.min_room_above_good, (task, demonstrator)
+            assert bad < good and demonstrator_table.room_ratio(best, good) >= config.min_room_above_good, (task, demonstrator)
     assert len(archived) == table.groupby(["task", "demonstrator"]).ngroups

@@ -17,9 +17,9 @@ from test_committed_results import RESULTS_PAGE, assert_page_quotes_table1, asse
 
 from genil.cli import main as genil_main
 from genil.core.data import DemoSet
-from genil.pipeline import demonstrators
-from genil.pipeline.curves import load_curves
-from genil.pipeline.demo_archive import archive_dir
+from genil.demos import demonstrator_table
+from genil.demos.archive import archive_dir
+from genil.rl.curves import load_curves
 from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
 
@@ -50,7 +50,7 @@ def test_the_plan_has_twenty_new_demonstrators_per_task(plan):
 
 def test_planned_demonstrators_are_the_first_twenty_that_pass_their_checks(plan):
     """A failed demonstrator is reported in the table and replaced by the next seed, never silently dropped."""
-    table = demonstrators.summary(demonstrators.load(RESULTS, PRESET))
+    table = demonstrator_table.summary(demonstrator_table.load(RESULTS, PRESET))
     assert set(table["task"]) == set(plan.tasks)
     for task in plan.tasks:
         mine = table[table["task"] == task]
@@ -87,7 +87,7 @@ def test_every_planned_cell_has_its_rows_and_stages_and_no_other_cell_has_any(pl
 
 def test_archived_demo_sets_are_the_recorded_demonstrators(plan):
     """The archived demo sets (``demos restore`` puts them back in a cache) are the very ones behind the rows."""
-    table = demonstrators.load(RESULTS, PRESET)
+    table = demonstrator_table.load(RESULTS, PRESET)
     archived = sorted(archive_dir(RESULTS, PRESET).glob("*/*.npz"))
     assert archived, "the Hopper demo sets are archived beside the rows"
     for path in archived:
@@ -95,14 +95,14 @@ def test_archived_demo_sets_are_the_recorded_demonstrators(plan):
         recorded = table[(table["task"] == task) & (table["demos_key"] == key)]
         (demonstrator,) = set(recorded["demonstrator"].astype(int))
         assert demonstrator in plan.demonstrators_of(task), (task, demonstrator)
-        now = demonstrators.demonstrator_rows(PRESET, DemoSet.load(path), plan_config(task).demos, demonstrator, key, "")
+        now = demonstrator_table.demonstrator_rows(PRESET, DemoSet.load(path), plan_config(task).demos, demonstrator, key, "")
         merged = recorded.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
         assert len(merged) == len(recorded) == len(now), (task, demonstrator)
         assert (merged["true_return"] == merged["true_return_archived"]).all(), (task, demonstrator)
 
 
 def plan_config(task: str):
-    from genil.configuration.config import preset
+    from genil.methods.registry import preset
 
     return preset(PRESET, task)
 

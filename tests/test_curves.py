@@ -8,7 +8,7 @@ import pytest
 
 from genil.infra.errors import DataError
 from genil.infra.results import table_path
-from genil.pipeline.curves import CURVE_COLUMNS, CURVE_KEY, CURVE_MAP_FILE, CURVES_FILE, load_curves, record_curves
+from genil.rl.curves import CURVE_COLUMNS, CURVE_KEY, CURVE_MAP_FILE, CURVES_FILE, load_curves, record_curves
 
 
 def _curves(demonstrators, offset: float = 0.0) -> pd.DataFrame:

@@ -9,12 +9,12 @@ import pandas as pd
 import pytest
 
 from genil.cli import main
-from genil.configuration.config import preset
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
+from genil.demos.training import demos_dir, demos_key
 from genil.infra.store import file_sha256
-from genil.pipeline.demos import demos_dir, demos_key
-from genil.pipeline.grid import GridOptions, expand, run_grid
+from genil.methods.registry import preset
+from genil.runs.grid import GridOptions, expand, run_grid
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
 SMOKE = preset("smoke", "halfcheetah")
@@ -101,13 +101,13 @@ def _archived(tmp_path: Path, capsys) -> Path:
 
 
 def test_archive_records_the_demonstrator_rows_a_restore_checks_and_refuses_another_set(tmp_path, capsys):
-    from genil.pipeline import demonstrators
+    from genil.demos import demonstrator_table
 
     results = _archived(tmp_path, capsys)
-    rows = demonstrators.load(results, "smoke")
+    rows = demonstrator_table.load(results, "smoke")
     archived = DemoSet.load(FIXTURE)
     assert set(rows["demos_key"]) == {KEY} and len(rows) == 2 + len(archived.unseen), "its demos and unseen set"
-    assert demonstrators.matches_rows(rows, archived)
+    assert demonstrator_table.matches_rows(rows, archived)
     code, _, err = _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
                         "--results-dir", str(results), "--cache-dir",
                         str(_cache_with(tmp_path, "retrained", _other_demo_set(tmp_path))))
@@ -128,9 +128,9 @@ def test_restore_checks_every_archived_set_before_it_writes_any(damage, tmp_path
             view.unlink()
         expected = "has no demonstrator rows"
     else:
-        (results / "smoke" / "demo_sets" / "walker2d").mkdir()
-        shutil.copy(archived, results / "smoke" / "demo_sets" / "walker2d" / f"{KEY}.npz")
-        expected = "demo_sets/walker2d is not the folder of a task (unknown task 'walker2d'"
+        (results / "smoke" / "demo_sets" / "humanoid").mkdir()
+        shutil.copy(archived, results / "smoke" / "demo_sets" / "humanoid" / f"{KEY}.npz")
+        expected = "demo_sets/humanoid is not the folder of a task (unknown task 'humanoid'"
     fresh = tmp_path / "fresh"
     code, out, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
                           "--cache-dir", str(fresh))

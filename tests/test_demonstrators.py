@@ -8,13 +8,10 @@ import pytest
 import torch
 
 from genil.cli import main
-from genil.configuration.config import preset, resolve_config
 from genil.core.data import DemoSet, Trajectory
 from genil.core.tasks import get_task
-from genil.infra.errors import ConfigError, DataError, GenilError
-from genil.infra.results import RUN_COLUMNS, read_table
-from genil.pipeline import demonstrators
-from genil.pipeline.demos import (
+from genil.demos import demonstrator_table
+from genil.demos.training import (
     check_order,
     checkpoint_path,
     demos_dir,
@@ -22,8 +19,11 @@ from genil.pipeline.demos import (
     normalizer_path,
     room_above_good,
 )
-from genil.pipeline.grid import expand
-from genil.pipeline.rollouts import ppo_class
+from genil.infra.errors import ConfigError, DataError, GenilError
+from genil.infra.results import RUN_COLUMNS, read_table
+from genil.methods.registry import preset, resolve_config
+from genil.rl.ppo import ppo_class
+from genil.runs.grid import expand
 from genil.views.comparison import write_comparison
 from genil.views.leaderboard import write_leaderboard
 from genil.views.reports import unit_means
@@ -135,9 +135,9 @@ def test_demos_command_reports_every_demonstrator(halfcheetah_demos, halfcheetah
             "--results-dir", str(tmp_path), "--quiet"]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    table = demonstrators.load(tmp_path, "smoke")
+    table = demonstrator_table.load(tmp_path, "smoke")
     assert sorted(table["demonstrator"].unique()) == [0, 1]
-    summary = demonstrators.summary(table).set_index("demonstrator")
+    summary = demonstrator_table.summary(table).set_index("demonstrator")
     for d, demo_set in ((0, halfcheetah_demos), (1, halfcheetah_demos_1)):
         assert summary.loc[d, "room_above_good"] == pytest.approx(room_above_good(demo_set))
         assert f"demonstrator {d}: " in out and f"best unseen / good {room_above_good(demo_set):.2f}" in out

@@ -1,10 +1,14 @@
 import numpy as np
 
-from genil.configuration.config import preset
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
+from genil.demos.training import demos_dir, load_or_create_demos
 from genil.infra.provenance import hardware
-from genil.pipeline.demos import demos_dir, load_or_create_demos
+from genil.methods.registry import preset, resolve_config
+
+TINY = ("demos.updates=8", "demos.checkpoint_every=2", "demos.bad_checkpoint=2", "demos.good_checkpoint=4",
+        "demos.unseen_checkpoints=0,6,8", "demos.misordered=warn", "demos.ppo.n_steps=256", "demos.max_episode_steps=200")
+"""A demonstrator of a few seconds: PPO trained and its checkpoints rolled out by the real path."""
 
 
 def test_smoke_halfcheetah_demos_have_a_real_spread_of_quality(halfcheetah_demos):
@@ -21,7 +25,6 @@ def test_smoke_halfcheetah_demos_have_a_real_spread_of_quality(halfcheetah_demos
     checkpoints = np.array([t.checkpoint for t in demo_set.unseen_trajectories])
     assert np.corrcoef(checkpoints, unseen)[0, 1] > 0.5
     assert bad.actions.shape == (len(bad), 6) and bad.observations.dtype == np.float32
-    assert demo_set.metadata["hardware"] == hardware("cpu"), "a demo set names the CPU, torch and device it was made on"
 
 
 def test_demos_are_cached_by_content(halfcheetah_demos, cache_dir):
@@ -33,16 +36,16 @@ def test_demos_are_cached_by_content(halfcheetah_demos, cache_dir):
     assert DemoSet.load(path).trajectories[0].episode_return == halfcheetah_demos.trajectories[0].episode_return
 
 
-def test_a_corrupt_cached_demo_file_is_moved_aside_and_rerecorded(halfcheetah_demos, cache_dir, cache_copy):
-    config = preset("smoke", "halfcheetah")
-    private = cache_copy(demos_dir(cache_dir, get_task("halfcheetah"), config.demos, 0))  # the shared entry stays whole
-    path = demos_dir(private, get_task("halfcheetah"), config.demos, 0) / "demos.npz"
-    original = path.read_bytes()
-    path.write_bytes(original[:1000])
+def test_a_corrupt_cached_demo_file_is_moved_aside_and_rerecorded(tmp_path):
+    config = resolve_config("smoke", "halfcheetah", TINY)
+    demo_set, path = load_or_create_demos(config, tmp_path, lambda _: None)
+    assert demo_set.metadata["hardware"] == hardware("cpu"), "a demo set names the CPU, torch and device it was made on"
+    path.write_bytes(path.read_bytes()[:1000])
     messages = []
-    demo_set, _ = load_or_create_demos(config, private, messages.append)
+    again, _ = load_or_create_demos(config, tmp_path, messages.append)
     assert any("moved it to" in m for m in messages)
     assert list(path.parent.glob("demos.corrupt-*.npz")), "the corrupt file is kept for inspection, not deleted"
     # Checkpoints were cached, so only the rollouts were redone, and they reproduce the same demos.
     assert not any("training PPO" in m for m in messages)
-    np.testing.assert_array_equal(demo_set.trajectories[1].observations, halfcheetah_demos.trajectories[1].observations)
+    for first, second in zip(demo_set.trajectories, again.trajectories, strict=True):
+        np.testing.assert_array_equal(first.observations, second.observations)

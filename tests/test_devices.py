@@ -13,8 +13,8 @@ import torch
 from test_faults import _one_error_line
 
 from genil.cli import main
-from genil.configuration.config import preset
 from genil.core.tasks import get_task
+from genil.demos.importers import imported_dir
 from genil.infra import devices
 from genil.infra.devices import DEVICE_VARIABLE, resolve_device, select_device, selected_device
 from genil.infra.provenance import (
@@ -27,9 +27,9 @@ from genil.infra.provenance import (
     torch_build,
 )
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, load_runs, read_table, table_path, upsert
-from genil.pipeline.imports import imported_dir
-from genil.pipeline.run_spec import RunSpec, resolve_run
-from genil.pipeline.runner import execute
+from genil.methods.registry import preset
+from genil.runs.run_spec import RunSpec, resolve_run
+from genil.runs.runner import execute
 from genil.views.comparison import write_comparison
 from genil.views.leaderboard import write_leaderboard
 
@@ -171,7 +171,7 @@ def test_ppo_and_bc_are_built_on_the_selected_device(monkeypatch, no_gpu):
 
     from genil.core import cloning
     from genil.core.data import Trajectory
-    from genil.pipeline import rollouts
+    from genil.rl import ppo
 
     asked = []
 
@@ -179,11 +179,11 @@ def test_ppo_and_bc_are_built_on_the_selected_device(monkeypatch, no_gpu):
         asked.append(True)
         return "cpu"
 
-    monkeypatch.setattr(rollouts, "selected_device", spy)
+    monkeypatch.setattr(ppo, "selected_device", spy)
     monkeypatch.setattr(cloning, "selected_device", spy)
     task = get_task("hopper")
     venv = task.make_vec_env(1, 0)
-    assert rollouts.make_ppo(task, venv, preset("smoke", "hopper").demos.ppo, 0).device.type == "cpu" and asked
+    assert ppo.make_ppo(task, venv, preset("smoke", "hopper").demos.ppo, 0).device.type == "cpu" and asked
     venv.close()
     asked.clear()
     demo = Trajectory(np.zeros((8, 11), np.float32), np.zeros((8, 3), np.float32), np.zeros(8))

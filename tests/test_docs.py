@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from genil.configuration.arguments import UsageError
+from genil.cli.arguments import UsageError
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]

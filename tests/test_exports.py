@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from genil.cli import main
-from genil.configuration.config import preset
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
-from genil.pipeline.demos import demos_dir
-from genil.pipeline.imports import load_imported_demos
+from genil.demos.importers import load_imported_demos
+from genil.demos.training import demos_dir
+from genil.methods.registry import preset
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
 

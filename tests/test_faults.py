@@ -48,8 +48,8 @@ from genil.cli import main
 from genil.core.data import DemoSet
 from genil.infra.progress import make_log
 from genil.infra.results import read_table, table_path
-from genil.pipeline.run_spec import RunSpec, resolve_run
-from genil.pipeline.runner import execute
+from genil.runs.run_spec import RunSpec, resolve_run
+from genil.runs.runner import execute
 
 ROOT = Path(__file__).resolve().parent.parent
 TREX = ["run", "--task", TASK, "--method", "trex", "--seed", "0", "--preset", "smoke"]

@@ -8,8 +8,8 @@ import pytest
 
 from genil.cli import main
 from genil.infra.errors import GenilError
-from genil.pipeline.grid import GridOptions, gpu_notice
-from genil.pipeline.run_spec import RunSpec
+from genil.runs.grid import GridOptions, gpu_notice
+from genil.runs.run_spec import RunSpec
 
 
 def _options(stage: str = "all", policy_on_cpu: bool = False) -> GridOptions:

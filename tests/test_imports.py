@@ -10,12 +10,12 @@ import pytest
 
 from genil.cli import main
 from genil.core.data import DemoSet
+from genil.demos.importers import imported_dir, load_imported_demos
+from genil.demos.training import summarise
 from genil.infra.errors import DataError
 from genil.infra.results import load_points
 from genil.infra.store import file_sha256
-from genil.pipeline.demos import summarise
-from genil.pipeline.imports import imported_dir, load_imported_demos
-from genil.pipeline.run_spec import RunSpec, resolve_run
+from genil.runs.run_spec import RunSpec, resolve_run
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "halfcheetah_smoke_demos.npz"
 MINARI_ID = "genil-test/halfcheetah-random-v0"
@@ -275,9 +275,9 @@ def test_run_and_grid_learn_from_the_imported_set(tmp_path, capsys, fixture_set)
 def test_an_episode_too_large_to_unpack_is_refused_before_it_is_read(tmp_path, capsys, fixture_set, monkeypatch):
     """The unpacked size is read from the .npz's directory, so an episode of many GB is refused without
     allocating it (here the limit is lowered below the fixture's episodes)."""
-    from genil.pipeline import imports
+    from genil.demos import importers
 
-    monkeypatch.setattr(imports, "MAX_EPISODE_BYTES", 10_000)
+    monkeypatch.setattr(importers, "MAX_EPISODE_BYTES", 10_000)
     cache = tmp_path / "cache"
     code, out, err = import_cli(capsys, "halfcheetah", write_folder(tmp_path / "big", fixture_set, 3), "mine", cache)
     assert code == 2 and out == "" and err.count("\n") == 1

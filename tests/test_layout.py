@@ -11,24 +11,30 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("genil", "baselines", "ablations", "paper_figures")
+PACKAGES = ("genil", "baselines", "ablations", "paper_figures", "tools")
 MAX_LINES = 400
 MAX_FUNCTION_LINES = 70
 FORBIDDEN = {  # package -> the packages its modules must not import (they build on it, not it on them)
-    "genil": {"baselines", "ablations", "paper_figures"},
-    "baselines": {"ablations", "paper_figures"},
-    "ablations": {"paper_figures"},
+    "genil": {"baselines", "ablations", "paper_figures", "tools"},
+    "baselines": {"ablations", "paper_figures", "tools"},
+    "ablations": {"paper_figures", "tools"},
+    "paper_figures": {"tools"},
 }
-LAYERS = {  # genil subpackage -> the genil subpackages it may import besides itself (the command line, genil/cli.py,
-    # sits on top and may import any of them)
+_BELOW_METHODS = {"infra", "estimators", "core", "configuration", "rl"}
+LAYERS = {  # genil subpackage -> the genil subpackages it may import besides itself, bottom to top
     "infra": set(),
     "estimators": {"infra"},
     "core": {"infra", "estimators"},
     "configuration": {"infra", "estimators", "core"},
-    "methods": {"infra", "estimators", "core", "configuration"},
-    "pipeline": {"infra", "estimators", "core", "configuration", "methods"},
-    "views": {"infra", "estimators", "core", "configuration"},
+    "rl": {"infra", "estimators", "core", "configuration"},
+    "methods": _BELOW_METHODS,
+    "demos": _BELOW_METHODS,
+    "runs": _BELOW_METHODS | {"methods", "demos"},
+    "views": {"infra", "estimators", "core", "configuration", "methods"},  # methods: the registry's names only
+    "cli": {"infra", "estimators", "core", "configuration", "rl", "methods", "demos", "runs", "views"},
 }
+METHOD_PACKAGES = {"baselines": _BELOW_METHODS | {"methods"}}
+"""Packages of methods outside genil, held to the rule of genil/methods/ (they may import it, and nothing above)."""
 
 
 def _modules(package: str) -> list[Path]:
@@ -64,10 +70,10 @@ def test_packages_import_only_downwards(package):
     assert not {path: names for path, names in wrong.items() if names}
 
 
-def test_genil_is_its_layers_and_the_command_line():
+def test_genil_is_its_layers():
     top = {path.name for path in (ROOT / "genil").iterdir() if path.suffix == ".py"}
     folders = {path.name for path in (ROOT / "genil").iterdir() if path.is_dir() and path.name != "__pycache__"}
-    assert top == {"__init__.py", "__main__.py", "cli.py"}
+    assert top == {"__init__.py", "__main__.py"}
     assert folders == set(LAYERS)
 
 
@@ -75,6 +81,21 @@ def test_genil_is_its_layers_and_the_command_line():
 def test_layers_import_only_the_layers_below(layer):
     wrong = {str(path.relative_to(ROOT)): sorted(_imported_layers(path) - LAYERS[layer] - {layer})
              for path in _modules(f"genil/{layer}")}
+    assert not {path: names for path, names in wrong.items() if names}
+
+
+@pytest.mark.parametrize("package", sorted(METHOD_PACKAGES))
+def test_method_packages_import_what_genil_methods_may(package):
+    wrong = {str(path.relative_to(ROOT)): sorted(_imported_layers(path) - METHOD_PACKAGES[package])
+             for path in _modules(package)}
+    assert not {path: names for path, names in wrong.items() if names}
+
+
+def test_views_take_only_names_from_the_methods_layer():
+    """Views order method names by the registry; nothing else of the methods layer (torch, fits) is theirs."""
+    wrong = {str(path.relative_to(ROOT)): sorted(name for name in _imported_modules(path)
+                                                 if name.startswith("genil.methods") and name != "genil.methods.registry")
+             for path in _modules("genil/views")}
     assert not {path: names for path, names in wrong.items() if names}
 
 
@@ -128,13 +149,19 @@ def test_the_length_check_sees_long_functions(tmp_path):
     assert _long_functions(module) == {"long": MAX_FUNCTION_LINES + 1}
 
 
-def test_method_modules_never_import_the_config_back():
-    """The config loads every registered method module by name (their sections and preset values); a method module
-    that imported the config at run time would close a cycle the static layer check cannot see."""
-    probe = ("import importlib, sys\n"
-             "from genil.configuration.registry import REGISTRY\n"
-             "for target in REGISTRY.values():\n"
-             "    importlib.import_module(target.split(':')[0])\n"
-             "print(sorted(m for m in sys.modules if m.startswith(('genil.configuration.config', 'genil.configuration.presets'))))")
+def test_configuration_loads_no_method():
+    """Every configuration module imported and the core's presets of every preset x task resolved, no method module
+    (genil.methods.*, baselines.*) is loaded: the registry, above, adds the methods' sections."""
+    probe = ("import pkgutil, importlib, sys\n"
+             "import genil.configuration as c\n"
+             "for m in pkgutil.iter_modules(c.__path__):\n"
+             "    importlib.import_module(f'genil.configuration.{m.name}')\n"
+             "from genil.configuration.config import build_config\n"
+             "from genil.configuration.presets import PRESETS, core_preset_values\n"
+             "from genil.core.tasks import TASKS\n"
+             "for p in PRESETS:\n"
+             "    for t in TASKS:\n"
+             "        build_config(core_preset_values(p, t), {})\n"
+             "print(sorted(m for m in sys.modules if m.startswith(('genil.methods', 'baselines'))))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]"

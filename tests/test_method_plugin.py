@@ -16,8 +16,8 @@ import pytest
 
 from genil.cli import build_parser
 from genil.cli import main as genil_main
-from genil.configuration import registry
-from genil.configuration.config import preset
+from genil.methods import registry
+from genil.methods.registry import preset
 
 TOY_MODULE = '''
 from dataclasses import dataclass

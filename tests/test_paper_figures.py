@@ -219,7 +219,7 @@ def _synthetic_curves(results_dir: Path) -> None:
     import pandas as pd
 
     from genil.infra.results import POINT_COLUMNS, POINT_KEY, POINTS_FILE, table_path, upsert
-    from genil.pipeline.curves import record_curves
+    from genil.rl.curves import record_curves
 
     curves, points = [], []
     for method, slope in (("genil", 100.0), ("trex", -50.0)):

@@ -8,23 +8,22 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from genil.configuration.config import preset
-from genil.configuration.registry import CALIBRATION, REGISTRY, get_method
 from genil.core.data import Demonstrations, StateOnlyDemos
 from genil.core.metrics import BEYOND_DEMO_KEYS
 from genil.core.reward.model import RewardModel
 from genil.core.reward.nets import make_reward_net
 from genil.core.tasks import get_task
+from genil.demos.training import demos_dir, load_or_create_demos
 from genil.infra.errors import GenilError
 from genil.infra.results import load_points, load_runs
 from genil.infra.seeding import child_seed, derive_seed, make_rng
 from genil.methods.base import LearnedReward, TrueReward
-from genil.pipeline.curves import load_curves
-from genil.pipeline.demos import demos_dir, load_or_create_demos
-from genil.pipeline.grid import GridOptions, expand, run_grid
-from genil.pipeline.rl import TrainedPolicy, evaluate, train_policy
-from genil.pipeline.run_spec import RunSpec
-from genil.pipeline.runner import execute
+from genil.methods.registry import CALIBRATION, REGISTRY, get_method, preset
+from genil.rl.curves import load_curves
+from genil.rl.policy_training import TrainedPolicy, evaluate, train_policy
+from genil.runs.grid import GridOptions, expand, run_grid
+from genil.runs.run_spec import RunSpec
+from genil.runs.runner import execute
 
 METHODS = ("genil", "trex", "drex", "bc")
 
@@ -168,7 +167,7 @@ def test_observation_only_methods_never_receive_actions_or_rewards(halfcheetah_d
 
 
 def test_registry_errors():
-    assert set(REGISTRY) == set(METHODS) | set(CALIBRATION)
+    assert set(METHODS) | set(CALIBRATION) <= set(REGISTRY)  # a method added by one registry line breaks nothing here
     with pytest.raises(GenilError, match="unknown method 'genl' \\(did you mean 'genil'\\?\\)"):
         get_method("genl")
     with pytest.raises(GenilError, match="grid has no runs"):
@@ -186,7 +185,7 @@ def test_atari_runs_all_four_methods_end_to_end(breakout_demos, cache_dir, tmp_p
 
 
 def test_normalised_score_compares_over_the_evaluation_horizon(halfcheetah_demos):
-    from genil.pipeline.rows import demo_returns
+    from genil.runs.rows import demo_returns
 
     bad, good = halfcheetah_demos.trajectories[0], halfcheetah_demos.trajectories[1]
     assert demo_returns(halfcheetah_demos, None) == (bad.episode_return, good.episode_return)
@@ -198,7 +197,7 @@ def test_distributed_grid_pulls_every_cell_once_from_a_shared_study(halfcheetah_
     import optuna
 
     from genil.infra.studies import resolve_storage
-    from genil.pipeline.grid import run_grid_distributed
+    from genil.runs.grid import run_grid_distributed
 
     specs = expand(["halfcheetah"], ["trex", "bc"], [0, 1], "smoke")
     options = GridOptions(stage="extrapolation", results_dir=tmp_path / "results", cache_dir=cache_dir, quiet=True)
@@ -263,8 +262,8 @@ def test_random_reward_is_an_untrained_net_from_the_run_rng(calibration_results)
 
 def test_runs_with_the_same_ppo_inputs_train_ppo_once(calibration_results, halfcheetah_demos_1, cache_dir, tmp_path):
     """The oracle of seed 0 on demonstrator 1 is the same PPO as on demonstrator 0: copied, not trained again."""
-    from genil.pipeline.policy_stage import ppo_key
-    from genil.pipeline.run_spec import resolve_run
+    from genil.runs.policy_stage import ppo_key
+    from genil.runs.run_spec import resolve_run
 
     first = calibration_results[1]["oracle"]
     again = execute(RunSpec("halfcheetah", "oracle", 0, "smoke", demonstrator=1), "all", results_dir=tmp_path,

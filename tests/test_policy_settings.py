@@ -47,8 +47,8 @@ def test_the_small_hopper_policy_stage_is_the_setting_its_tuning_rows_choose():
     0-4 is >= 2.0; between equally cheap ones, the higher IQM (committed rows in results/small/policy_settings)."""
     from pathlib import Path
 
-    from genil.configuration.config import preset, resolve_config
     from genil.estimators.stats import iqm
+    from genil.methods.registry import preset, resolve_config
 
     # The candidates ran on the numpy backend; Hopper's policy stage keeps SB3's update (benchmarks/ppo_parity.md).
     chosen = [o for o in policy_settings.SETTINGS[CHOSEN] if not o.startswith("policy.ppo.backend=")]

@@ -20,7 +20,6 @@ from pathlib import Path
 import optuna
 import pandas as pd
 import pytest
-import regression_guard as guard
 from optuna.trial import TrialState
 from test_sweep import FAST, ROOT, STUDY, _env, _fake_context, _fake_score, _finished, _worker, kill_mid_trial
 
@@ -31,7 +30,8 @@ from genil.infra.errors import GenilError
 from genil.infra.progress import make_log
 from genil.infra.results import RUN_KEY, read_table, table_path
 from genil.infra.studies import resolve_storage, storage_connection
-from genil.pipeline.grid import GridOptions, expand, run_grid
+from genil.runs.grid import GridOptions, expand, run_grid
+from tools import regression_guard as guard
 
 
 def _fresh_cache(path: Path) -> Path:

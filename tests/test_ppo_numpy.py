@@ -18,15 +18,16 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.logger import configure
 
-from genil.configuration.config import PPOConfig, preset, resolve_config
+from genil.configuration.config import PPOConfig
 from genil.core.tasks import get_task
+from genil.demos import demonstrator_table
+from genil.demos.training import demos_key
 from genil.infra.devices import DEVICE_VARIABLE
 from genil.infra.errors import ConfigError, GenilError
-from genil.pipeline import demonstrators
-from genil.pipeline.demos import demos_key
-from genil.pipeline.ppo_numpy import NumpyPPO
-from genil.pipeline.rollouts import make_ppo, ppo_device
-from genil.pipeline.run_spec import RunSpec, resolve_run
+from genil.methods.registry import preset, resolve_config
+from genil.rl.ppo import make_ppo, ppo_device
+from genil.rl.ppo_numpy import NumpyPPO
+from genil.runs.run_spec import RunSpec, resolve_run
 
 ROOT = Path(__file__).resolve().parent.parent
 SIZES = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
@@ -243,7 +244,7 @@ def test_demonstrator_keys_are_those_of_the_committed_small_demonstrators(task):
     they were, so the cached demonstrators are still found."""
     config = preset("small", task).demos
     assert config.ppo.backend == "sb3"
-    table = demonstrators.load(ROOT / "results", "small")
+    table = demonstrator_table.load(ROOT / "results", "small")
     committed = set(table.loc[(table["task"] == task) & (table["demonstrator"] == 0), "demos_key"])
     assert committed == {demos_key(get_task(task), config, 0)}
 
@@ -273,6 +274,6 @@ def test_stable_baselines3_is_the_minor_version_the_numpy_backend_was_checked_ag
     assert pin == f"stable-baselines3>={CHECKED_SB3},<{major}.{int(minor) + 1}", pin
     installed = stable_baselines3.__version__
     assert installed.split(".")[:2] == [major, minor], (
-        f"stable-baselines3 {installed} is installed, but genil/pipeline/ppo_numpy.py subclasses SB3's private API as "
+        f"stable-baselines3 {installed} is installed, but genil/rl/ppo_numpy.py subclasses SB3's private API as "
         f"of {CHECKED_SB3}: read its calls against {installed}, rerun benchmarks/ppo_parity.py, then move the pin in "
         "pyproject.toml and CHECKED_SB3 here")

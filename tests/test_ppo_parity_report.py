@@ -14,7 +14,7 @@ def _parity_module():
 
 
 def test_the_parity_report_regenerates_and_each_tasks_policy_stage_follows_its_verdict():
-    from genil.configuration.config import preset
+    from genil.methods.registry import preset
 
     parity = _parity_module()
     text, verdicts = parity.report()

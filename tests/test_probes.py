@@ -7,7 +7,7 @@ import pytest
 
 from genil.core.data import DemoSet, Trajectory
 from genil.core.tasks import get_task
-from genil.pipeline.probes import probe_metrics, probe_names, probe_results, probe_rollouts
+from genil.rl.probes import probe_metrics, probe_names, probe_results, probe_rollouts
 
 
 def _constant(value: float, length: int = 10, reward: float = 0.5) -> Trajectory:

@@ -1,10 +1,10 @@
 """CI guard on extrapolation quality: every learned-reward method on each guarded demo fixture stays in its bands.
 
 The bands live in ``tests/regression_floors.toml`` (how they were chosen is
-written there) and are refreshed only by ``python tests/refresh_floors.py
+written there) and are refreshed only by ``python tools/refresh_floors.py
 --write``. The fixtures are ``tests/data/*.npz``, checksummed in
 ``tests/data/manifest.json``. Every measurement is a fresh run through
-:func:`genil.pipeline.runner.execute` with the fixture pre-seeded in the demo cache.
+:func:`genil.runs.runner.execute` with the fixture pre-seeded in the demo cache.
 
 The sabotage tests break one defining step of a method (GenIL without its
 offspring, crossover ranks from the wrong parent, D-REX's noise order inverted,
@@ -26,12 +26,13 @@ import shutil
 
 import numpy as np
 import pytest
-import regression_guard as guard
 
-from genil.configuration.config import preset
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
-from genil.pipeline.demos import demos_key
+from genil.demos.training import demos_key
+from genil.methods.registry import preset
+from tools import regression_guard as guard
+from tools import sabotages
 
 FLOORS = guard.load_floors()
 ENTRIES = guard.floor_entries(FLOORS)
@@ -41,7 +42,7 @@ MIN_SEEDS = 10
 #: The margin rule, pinned: a sabotage must land max(3 sd, 0.05) outside a band set max(3 sd, 0.05) beyond the
 #: seeds' mean. A looser rule (a larger margin widens every band) or a weaker proof (a smaller margin) fails here.
 PINNED_RULE = {"sd_multiplier": 3.0, "min_margin": 0.05}
-CHECKS = [(name, method, sabotage) for name, method in ENTRIES for sabotage in guard.sabotages_of(method)
+CHECKS = [(name, method, sabotage) for name, method in ENTRIES for sabotage in sabotages.sabotages_of(method)
           if sabotage in {s for fields in FLOORS["bands"][name][method].values() for s in fields["proven_by"] + fields["tripped_by"]}]
 """(fixture, method, sabotage) where the floors file says the sabotage trips at least one band."""
 
@@ -98,7 +99,7 @@ def test_each_band_is_set_from_its_seeds_and_proven_by_a_sabotage():
                     f"{where}: the band is not [min(mean - margin, lowest seed), max(mean + margin, highest seed)] of its values")
                 for key in ("mean", "sd", "margin"):
                     assert fields[key] == pytest.approx(recomputed[key], abs=1e-4), (where, key)
-                for sabotage in guard.sabotages_of(method):
+                for sabotage in sabotages.sabotages_of(method):
                     assert len(fields[f"sabotaged_{sabotage}"]) == len(sabotage_seeds), (where, sabotage)
                 assert fields["proven_by"] == guard.proving_sabotages(method, fields), where
                 assert fields["tripped_by"] == guard.tripping_sabotages(method, fields), where
@@ -115,7 +116,7 @@ def test_every_sabotage_proves_a_band_and_genil_without_offspring_fails_on_both_
     seed, by less than the margin: without offspring the held-out pairs are demo against demo, all ranked right
     (1.0), while GenIL's own include its offspring's (0.95 on HalfCheetah, 0.91 on Hopper); the correlations
     alone cannot tell GenIL from T-REX there (GenIL's seed spread on one demonstrator is too wide)."""
-    for sabotage in guard.SABOTAGES:
+    for sabotage in sabotages.SABOTAGES:
         if sabotage not in ("no_mutation", "no_offspring"):
             assert _proven(sabotage), f"no band is proven by the sabotage {sabotage}"
     caught = _proven("no_offspring") | _proven("no_offspring", "tripped_by")
@@ -140,7 +141,7 @@ def test_a_genil_floor_that_trex_falls_below_by_the_margin():
 def test_the_floors_were_measured_on_the_code_that_runs_now():
     sources = FLOORS["measured_sources"]
     for needed in ("genil/core/genetic.py", "genil/methods/genil.py", "baselines/trex.py", "baselines/drex.py",
-                   "genil/core/reward/training.py", "genil/core/metrics.py", "tests/regression_guard.py"):
+                   "genil/core/reward/training.py", "genil/core/metrics.py", "tools/regression_guard.py"):
         assert needed in sources, f"{needed} is not among the files the floors were measured on"
     changed = [path for path in sources if not (guard.ROOT / path).is_file()]
     assert guard.sources_hash(sources) == FLOORS["measured_source_sha256"], (
@@ -150,7 +151,7 @@ def test_the_floors_were_measured_on_the_code_that_runs_now():
 
 
 def test_the_floors_table_and_the_docs_table_are_views_of_the_floors_file():
-    import refresh_floors
+    from tools import refresh_floors
 
     assert refresh_floors.TABLE.read_text() == refresh_floors.render_table(FLOORS), f"regenerate it: {guard.REMEASURE}"
     page = (guard.ROOT / "docs" / "ci-guard.md").read_text()
@@ -158,7 +159,7 @@ def test_the_floors_table_and_the_docs_table_are_views_of_the_floors_file():
     assert block, "docs/ci-guard.md lacks the sabotage table between its markers"
     assert block.group(1).splitlines() == refresh_floors.sabotage_table(FLOORS), (
         "docs/ci-guard.md's sabotage table is not the floors file's: paste "
-        "`python tests/refresh_floors.py --readme-table` between its markers")
+        "`python tools/refresh_floors.py --readme-table` between its markers")
 
 
 @pytest.mark.parametrize("name", guard.fixture_names())
@@ -166,7 +167,9 @@ def test_committed_fixture_matches_its_manifest(name):
     path = guard.fixture_path(name)  # checks size and sha256
     entry = guard.fixture(name)
     task = entry["task"]
-    assert path.stat().st_size <= MAX_FIXTURE_BYTES and name == f"{task}_{entry['preset']}"
+    # <task>_<preset>, or <task>_<preset>_<demonstrator> for a second demonstrator of one task and preset
+    assert path.stat().st_size <= MAX_FIXTURE_BYTES
+    assert name in (f"{task}_{entry['preset']}", f"{task}_{entry['preset']}_{entry['demo_seed']}")
     assert entry["command"].startswith(f"python -m genil demos --task {task} --preset {entry['preset']} "
                                        f"--demo-seeds {entry['demo_seed']}")
     assert entry["demos_key"] == demos_key(get_task(task), preset(entry["preset"], task).demos, entry["demo_seed"]), "stale"
@@ -221,7 +224,7 @@ def test_each_sabotage_trips_exactly_the_bands_it_proves(name, method, sabotage,
     """
     bands = FLOORS["bands"][name][method]
     must_trip = {metric for metric, fields in bands.items() if sabotage in fields["proven_by"]}
-    with guard.SABOTAGES[sabotage].make():
+    with sabotages.SABOTAGES[sabotage].make():
         measured = guard.measure(name, method, GUARD_SEED, tmp_path)
     verdict = guard.check_floors(name, method, measured, FLOORS)
     print(verdict.describe())
@@ -246,20 +249,20 @@ def test_the_genetic_and_noise_sabotages_do_what_they_say():
 
     config = GeneticConfig(n_offspring=4, n_ranks=4, crossover_step=5, p_mutation=0.3)
     demos = initial_ranked_set(np.zeros((40, 3)), np.ones((40, 3)), config)
-    with guard.SABOTAGES["no_offspring"].make():
+    with sabotages.SABOTAGES["no_offspring"].make():
         assert len(genil_method.breed(demos, config, np.random.default_rng(0))[0].trajectories) == 2
     assert len(genil_method.breed(demos, config, np.random.default_rng(0))[0].trajectories) == 6
     bad, good = demos.trajectories
-    with guard.SABOTAGES["wrong_parent_ranks"].make():
+    with sabotages.SABOTAGES["wrong_parent_ranks"].make():
         child = genetic.crossover_and_mutate(bad, good, len(demos.pool), config, np.random.default_rng(1))
     from_bad = (child["indices"] < 40) & ~child["mutated"]
     assert from_bad.any() and (~from_bad & ~child["mutated"]).any()
     assert np.all(child["ranks"][from_bad] == 4.0) and np.all(child["ranks"][~from_bad & ~child["mutated"]] == 0.0)
-    with guard.SABOTAGES["no_mutation"].make():
+    with sabotages.SABOTAGES["no_mutation"].make():
         child = genetic.crossover_and_mutate(bad, good, len(demos.pool), dataclasses.replace(config, p_mutation=1.0),
                                              np.random.default_rng(1))
     assert not child["mutated"].any()
-    with guard.SABOTAGES["inverted_noise_order"].make():
+    with sabotages.SABOTAGES["inverted_noise_order"].make():
         ranked = baselines.drex.RankedSet.from_observations([np.zeros((5, 3))] * 3, [0.0, 1.0, 2.0])
     assert [t.mean_rank for t in ranked.trajectories] == [2.0, 1.0, 0.0]
 
@@ -267,14 +270,14 @@ def test_the_genetic_and_noise_sabotages_do_what_they_say():
 def test_the_learner_sabotages_do_what_they_say(tmp_path):
     """Zero learning rate: the loss never moves; shuffled ranks: T-REX learns the inverted order; flipped labels:
     the inverted order is learned while the held-out pairs are still scored against the true labels."""
-    with guard.SABOTAGES["zero_learning_rate"].make():
+    with sabotages.SABOTAGES["zero_learning_rate"].make():
         guard.measure("hopper_small", "trex", GUARD_SEED, tmp_path / "frozen")
     frozen = json.loads(next((tmp_path / "frozen").rglob("fit.json")).read_text())["training"]["records"]
     assert len(frozen) >= 2 and np.allclose([r["loss"] for r in frozen], frozen[0]["loss"], rtol=1e-5)
-    with guard.SABOTAGES["shuffled_ranks"].make():
+    with sabotages.SABOTAGES["shuffled_ranks"].make():
         inverted = guard.measure("hopper_small", "trex", GUARD_SEED, tmp_path / "shuffled")
     assert inverted["partial_spearman_length"] < 0, "with two trajectories a derangement swaps them"
     assert inverted[guard.HELDOUT_ACCURACY] > 0.5, "shuffled ranks also shuffle the held-out labels"
-    with guard.SABOTAGES["flipped_labels"].make():
+    with sabotages.SABOTAGES["flipped_labels"].make():
         flipped = guard.measure("hopper_small", "trex", GUARD_SEED, tmp_path / "flipped")
     assert flipped["partial_spearman_length"] < 0 and flipped[guard.HELDOUT_ACCURACY] < 0.5

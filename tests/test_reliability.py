@@ -33,7 +33,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import regression_guard as guard
 import torch
 from stable_baselines3 import PPO
 
@@ -50,8 +49,9 @@ from genil.infra.results import (
     table_path,
     upsert,
 )
-from genil.pipeline.run_spec import RunSpec, resolve_run
-from genil.pipeline.runner import execute
+from genil.runs.run_spec import RunSpec, resolve_run
+from genil.runs.runner import execute
+from tools import regression_guard as guard
 
 ROOT = Path(__file__).resolve().parent.parent
 TASK = "halfcheetah"
@@ -297,7 +297,7 @@ def test_sigkill_during_demonstrator_training_then_rerun_equals_an_uninterrupted
     """The resumed `demos` command records the same arrays as one never interrupted, run beside it on this CPU.
 
     (Bit-for-bit only within one machine: the committed fixture, recorded elsewhere, is compared by its
-    structure; its arrays are compared by ``tests/refresh_floors.py --regenerate-fixtures``.)
+    structure; its arrays are compared by ``tools/refresh_floors.py --regenerate-fixtures``.)
     """
     def argv(cache: Path) -> list[str]:
         return ["demos", "--task", TASK, "--preset", "smoke", "--demo-seeds", str(guard.fixture(f"{TASK}_smoke")["demo_seed"]),
@@ -394,7 +394,7 @@ def test_a_corrupted_cache_entry_is_recomputed_not_trusted(finished_run, tmp_pat
 WORKER_POOL_SCRIPT = """
 import time
 
-from genil.pipeline.workers import WorkerPool, in_worker
+from genil.infra.workers import WorkerPool, in_worker
 
 if __name__ == "__main__":
     pool = WorkerPool(2, 1)

@@ -6,16 +6,16 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
-import genil.pipeline.rl as rl
-from genil.configuration.config import preset
+import genil.rl.policy_training as rl
 from genil.core.reward.config import RewardConfig
 from genil.core.reward.model import RewardModel
 from genil.core.tasks import get_task
 from genil.infra.errors import ConfigError
-from genil.pipeline.learned_reward_env import LearnedRewardVecEnv, RelabelRollout
-from genil.pipeline.ppo_numpy import NumpyPPO
-from genil.pipeline.rl import LATE_FRACTION, TrainedPolicy, evaluate
-from genil.pipeline.rollouts import record_episodes
+from genil.methods.registry import preset
+from genil.rl.learned_reward_env import LearnedRewardVecEnv, RelabelRollout
+from genil.rl.policy_training import LATE_FRACTION, TrainedPolicy, evaluate
+from genil.rl.ppo_numpy import NumpyPPO
+from genil.rl.rollouts import record_episodes
 
 
 def _step(wrapped, n_steps, action):
@@ -316,7 +316,7 @@ def test_a_reloaded_model_and_its_statistics_evaluate_like_the_trained_one(tmp_p
 
 
 def test_observation_normalisation_is_refused_on_atari():
-    from genil.configuration.config import resolve_config
+    from genil.methods.registry import resolve_config
 
     with pytest.raises(ConfigError, match="policy.normalize_observations is for MuJoCo"):
         resolve_config("smoke", "breakout", ["policy.normalize_observations=true"])

@@ -4,7 +4,7 @@ import itertools
 from types import SimpleNamespace
 
 import genil.infra.progress as progress
-from genil.pipeline.rollouts import progress_callback
+from genil.rl.ppo import progress_callback
 
 
 def test_progress_callback_logs_each_update_once_and_the_end_once(monkeypatch):

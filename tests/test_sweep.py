@@ -1,6 +1,6 @@
 """``python -m ablations.sweep``: search space, trial loop, storage, workers, held-out check and summary.
 
-The end-to-end tests run the real code path (``genil.pipeline.runner.execute`` on the
+The end-to-end tests run the real code path (``genil.runs.runner.execute`` on the
 smoke-preset HalfCheetah demos of the session cache) with fewer snippet
 pairs and one reward epoch per run, so a trial costs a second or two.
 """
@@ -22,12 +22,12 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.trial import FixedTrial, TrialState
 
 from ablations import sweep
-from genil.configuration.config import resolve_config
 from genil.core.genetic import GeneticSelectionError
 from genil.infra.errors import ConfigError, DataError
 from genil.infra.progress import make_log
 from genil.infra.results import PARAMETERS_FILE, read_parameters, with_parameters
 from genil.infra.studies import HEARTBEAT_ATTR
+from genil.methods.registry import resolve_config
 
 ROOT = Path(__file__).resolve().parent.parent
 # One demonstrator (the committed fixture's, demonstrator 0) serves every seed, so no test trains another.

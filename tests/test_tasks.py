@@ -1,16 +1,50 @@
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
+import pandas as pd
 import pytest
 
-from genil.core.tasks import ATARI_FRAME_SKIP, TASKS, get_task
+from genil.cli import main
+from genil.configuration import presets
+from genil.configuration.presets import MUJOCO_TUNING
+from genil.core.tasks import ATARI_FRAME_SKIP, PAPER_TASKS, TASKS, get_task
 from genil.infra.errors import GenilError
 
 
-def test_registry_has_the_five_tasks():
-    assert set(TASKS) == {"halfcheetah", "hopper", "breakout", "beamrider", "spaceinvaders"}
+def test_registry_has_the_papers_five_tasks_and_walker2d():
+    assert set(PAPER_TASKS) == {"halfcheetah", "hopper", "breakout", "beamrider", "spaceinvaders"}
+    assert set(TASKS) == set(PAPER_TASKS) | {"walker2d"}
     assert {t.env_id for t in TASKS.values()} == {
-        "HalfCheetah-v5", "Hopper-v5", "ALE/Breakout-v5", "ALE/BeamRider-v5", "ALE/SpaceInvaders-v5",
+        "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "ALE/Breakout-v5", "ALE/BeamRider-v5", "ALE/SpaceInvaders-v5",
     }
+
+
+def test_every_mujoco_task_has_its_tuning_entry_and_presets_branch_on_no_task_name():
+    """A MuJoCo task is one Task line plus one MUJOCO_TUNING entry: nothing in the presets names a task."""
+    assert {name for name, task in TASKS.items() if task.domain == "mujoco"} == set(MUJOCO_TUNING)
+    source = (Path(presets.__file__)).read_text()
+    assert "task.name ==" not in source and "task.name !=" not in source and "task.name in" not in source
+
+
+def test_a_mujoco_task_without_a_tuning_entry_is_one_clear_error(monkeypatch):
+    monkeypatch.delitem(MUJOCO_TUNING, "walker2d")
+    with pytest.raises(GenilError, match="MuJoCo task 'walker2d' has no entry in MUJOCO_TUNING"):
+        presets.core_preset_values("smoke", "walker2d")
+
+
+def test_walker2d_added_as_data_runs_end_to_end(tmp_path):
+    """The real path (a PPO demonstrator, the demo cache, a reward method, the extrapolation stage, tidy rows) on
+    the task added as data, at a few updates (``make smoke TASK=walker2d`` runs the same path at smoke size)."""
+    shrink = ["demos.updates=8", "demos.ppo.n_steps=256", "demos.checkpoint_every=2", "demos.bad_checkpoint=2", "demos.good_checkpoint=4",
+              "demos.unseen_checkpoints=0,6,8", "demos.misordered=warn", "snippets.min_length=5",
+              "snippets.max_length=10", "snippets.n_pairs=50"]
+    argv = ["run", "--task", "walker2d", "--method", "trex", "--preset", "smoke", "--stage", "extrapolation",
+            "--results-dir", str(tmp_path / "results"), "--cache-dir", str(tmp_path / "cache"), "--quiet"]
+    assert main([*argv, *[item for override in shrink for item in ("--set", override)]]) == 0
+    runs = pd.read_parquet(tmp_path / "results" / "smoke" / "runs.parquet")
+    assert set(runs["task"]) == {"walker2d"} and set(runs["method"]) == {"trex"}
+    assert np.isfinite(runs.loc[runs["metric"] == "spearman", "value"]).all()
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))

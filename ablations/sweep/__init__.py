@@ -58,7 +58,7 @@ queues its parameters again (``RetryHeartbeatStaleTrialCallback``), so a
 killed worker loses only its running trial's progress and a restarted one
 continues the study; the trial table's ``note`` names both trials.
 
-**Outputs.** Runs go through :func:`genil.pipeline.runner.execute` with variant
+**Outputs.** Runs go through :func:`genil.runs.runner.execute` with variant
 ``sweep:<overrides>`` and results directory ``<results-dir>/sweeps``, so their
 rows land in ``<results-dir>/sweeps/<preset>/runs.parquet`` and never mix with
 the main table. The tidy trial table is

@@ -19,8 +19,7 @@ from ablations.sweep.space import DEFAULT_PARAMS, Param, known_params, parse_spa
 from ablations.sweep.study import context_from_study, open_sweep_study
 from ablations.sweep.workers import run_worker, stale_retry
 from genil.cli import guarded
-from genil.configuration.arguments import (
-    TASK_NAMES,
+from genil.cli.arguments import (
     Parser,
     add_launcher,
     add_overrides,
@@ -28,6 +27,7 @@ from genil.configuration.arguments import (
     add_tasks,
     default_cache,
 )
+from genil.core.tasks import PAPER_TASKS
 from genil.infra.errors import ConfigError, GenilError
 from genil.infra.progress import Log, make_log
 from genil.infra.studies import (
@@ -40,7 +40,7 @@ from genil.infra.studies import (
     storage_connection,
     storage_file,
 )
-from genil.pipeline.run_spec import RunSpec
+from genil.runs.run_spec import RunSpec
 
 DEFAULT_STUDY_NAME = "genil-sweep-{task}-{objective}-{preset}"
 
@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Optuna studies over GenIL's genetic hyper-parameters. First argument: run (default) or summary.",
         epilog=f"Parameters: {known_params()}",
     )
-    add_tasks(parser, "--task", nargs="+", default=list(TASK_NAMES), help="tasks, one study each (default: all five)")
+    add_tasks(parser, "--task", nargs="+", default=list(PAPER_TASKS),
+              help="tasks, one study each (default: the paper's five)")
     parser.add_argument("--objective", choices=OBJECTIVES, default="extrapolation")
     parser.add_argument("--trials", type=int, default=20, help="finished (complete + pruned) trials per study, across all workers")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per trial: 0..S-1 (default: 3)")
@@ -105,8 +106,8 @@ def sweep_worker(argv: Sequence[str]) -> int:
 
 def launch(args: argparse.Namespace, argv: Sequence[str]) -> int:
     """``run --launcher``: the same sweep in ``args.workers`` workers on one shared --storage (see
-    :mod:`genil.pipeline.launcher`)."""
-    from genil.pipeline.launcher import Launch, launch_workers
+    :mod:`genil.runs.launcher`)."""
+    from genil.runs.launcher import Launch, launch_workers
 
     if args.storage is None and args.launcher == "slurm":
         raise GenilError("--launcher slurm: workers on other machines need a shared --storage (postgresql://...)")
@@ -149,7 +150,7 @@ def _validate(args: argparse.Namespace) -> None:
 
 def _prepare_demos(ctx: SweepContext, cache_dir: Path, log: Log, heldout: int) -> None:
     """Train / record the demos of every demonstrator the trial and held-out seeds learn from, before any trial."""
-    from genil.pipeline.demos import load_or_create_demos
+    from genil.demos.training import load_or_create_demos
 
     config = RunSpec(ctx.task, METHOD, 0, ctx.preset, ctx.base_overrides).config()
     seeds = [*ctx.seeds, *heldout_seeds(heldout)]

@@ -14,7 +14,7 @@ from ablations.sweep.objective import METHOD, Evaluator, SweepContext
 from ablations.sweep.space import variant_name
 from genil.infra.errors import ConfigError
 from genil.infra.progress import Log
-from genil.pipeline.run_spec import RunSpec
+from genil.runs.run_spec import RunSpec
 
 HELDOUT_SEED_BASE = 1000
 DEFAULT_HELDOUT_SEEDS = 5

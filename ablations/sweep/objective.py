@@ -19,7 +19,7 @@ from ablations.sweep.space import Param, params_to_overrides, sample_genil_param
 from genil.infra.errors import ConfigError
 from genil.infra.progress import Log
 from genil.infra.studies import Heartbeat, mark_worker
-from genil.pipeline.run_spec import RunSpec
+from genil.runs.run_spec import RunSpec
 
 METHOD = "genil"
 OBJECTIVES = ("extrapolation", "policy")
@@ -40,8 +40,8 @@ def objective_value(rows: pd.DataFrame, objective: str) -> float:
 
 
 def make_evaluator(objective: str, results_dir: Path, cache_dir: Path, command: str = "", quiet: bool = True) -> Evaluator:
-    """The real evaluation: :func:`genil.pipeline.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
-    from genil.pipeline.runner import execute
+    """The real evaluation: :func:`genil.runs.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
+    from genil.runs.runner import execute
 
     stage = "extrapolation" if objective == "extrapolation" else "policy"
 

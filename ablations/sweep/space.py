@@ -7,8 +7,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from genil.configuration.variants import variant_label
 from genil.infra.errors import ConfigError
+from genil.runs.variants import variant_label
 
 
 @dataclass(frozen=True)

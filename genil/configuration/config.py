@@ -1,11 +1,13 @@
-"""The run config: frozen, validated sections (the core's and the registered methods' own) and typed overrides.
+"""The run config: frozen, validated sections (the core's here, the methods' own handed in) and typed overrides.
 
 An :class:`ExperimentConfig` is everything one run needs besides the task,
-method and seed. It is built from a preset (``smoke``, ``small``, ``paper``; values in
-:mod:`genil.configuration.presets`)
-for a task's domain, optionally changed with ``section.field=value``
+method and seed. It is built from a preset (``smoke``, ``small``, ``paper``; the core's values in
+:mod:`genil.configuration.presets`) for a task, optionally changed with ``section.field=value``
 overrides (typed by the dataclass annotations; nothing is ``eval``-ed), and
-saved as JSON beside every result.
+saved as JSON beside every result. This module never loads a method: the method
+registry (:mod:`genil.methods.registry`) hands :func:`build_config` the registered
+methods' sections and preset values (``registry.resolve_config`` is the one call
+most code wants).
 
 Checkpoints are counted in PPO updates (one update = ``n_envs * n_steps``
 environment steps), as in the paper: "checkpointed every 20 training steps",
@@ -22,8 +24,6 @@ from typing import Any, Literal
 
 from genil.configuration.dataclass_io import field_values, to_plain
 from genil.configuration.overrides import apply_overrides
-from genil.configuration.presets import preset_values
-from genil.configuration.registry import REGISTRY, method_class
 from genil.core.reward.config import RewardConfig
 from genil.core.snippets import SnippetConfig
 from genil.core.tasks import get_task
@@ -41,7 +41,7 @@ class PPOConfig:
     """SB3 PPO hyper-parameters (the policy class follows the task: Mlp or Cnn).
 
     ``backend``: ``sb3`` (SB3's ``PPO``, every task) or ``numpy`` (SB3's ``PPO`` with its minibatch update
-    computed in NumPy, :mod:`genil.pipeline.ppo_numpy`: the same algorithm, several times faster per CPU-second
+    computed in NumPy, :mod:`genil.rl.ppo_numpy`: the same algorithm, several times faster per CPU-second
     on MuJoCo's MLP policies; MuJoCo only, always on the CPU).
     """
 
@@ -151,7 +151,7 @@ class PolicyConfig(_UpdateBudget):
     """PPO on a learned reward, evaluated on the true return.
 
     ``n_models`` PPO policies are trained per learned reward (the paper's
-    "five models in each trial"). ``reward_scaling`` (see :mod:`genil.pipeline.learned_reward_env`):
+    "five models in each trial"). ``reward_scaling`` (see :mod:`genil.rl.learned_reward_env`):
     ``return_std`` divides the learned reward by a running std of its
     discounted return; ``step_std_clip`` divides each ensemble member's reward
     by its own running per-step std and clips it to +-10 (the T-REX reference
@@ -190,28 +190,9 @@ class PolicyConfig(_UpdateBudget):
 CORE_SECTIONS: dict[str, type] = {
     "demos": DemoConfig, "snippets": SnippetConfig, "reward": RewardConfig, "policy": PolicyConfig,
 }
-"""The sections every run has; the registered methods add their own (:func:`section_types`)."""
-
-
-def method_sections() -> dict[str, type]:
-    """``section -> config dataclass`` declared by the registered methods (their ``config_sections``).
-
-    Two methods may declare one section (D-REX reads BC's ``bc``) only with the same class.
-    """
-    sections: dict[str, type] = {}
-    for name in REGISTRY:
-        for section, cls in getattr(method_class(name), "config_sections", {}).items():
-            if section in CORE_SECTIONS or section in ("preset", "task"):
-                raise ConfigError(f"method {name!r} declares config section {section!r}, which the core owns; rename it")
-            if sections.setdefault(section, cls) is not cls:
-                raise ConfigError(f"method {name!r} declares config section {section!r} as {cls.__name__}, "
-                                  f"another method as {sections[section].__name__}; share one class or rename it")
-    return sections
-
-
-def section_types() -> dict[str, type]:
-    """Every section of an :class:`ExperimentConfig`: the core's, then the methods'."""
-    return {**CORE_SECTIONS, **method_sections()}
+"""The sections every run has; the registered methods add their own (``genil.methods.registry.section_types``)."""
+RESERVED_SECTIONS = ("preset", "task", *CORE_SECTIONS)
+"""Names a method's own section may not take."""
 
 
 class Sections(Mapping):
@@ -293,21 +274,21 @@ class ExperimentConfig:
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ExperimentConfig:
-        """A stored (complete) config; a missing or unknown field is a :class:`ConfigError`."""
-        return _experiment_from_dict(data, defaults=False)
 
+def build_config(values: dict[str, Any], method_sections: Mapping[str, type], overrides: typing.Iterable[str] = (),
+                 *, defaults: bool = True) -> ExperimentConfig:
+    """An :class:`ExperimentConfig` from a flat config dict, ``overrides`` applied, built (and validated) once.
 
-def preset(name: str, task_name: str) -> ExperimentConfig:
-    """The named preset resolved for a task's domain."""
-    return resolve_config(name, task_name)
-
-
-def resolve_config(preset_name: str, task_name: str, overrides: typing.Iterable[str] = ()) -> ExperimentConfig:
-    """The preset with ``section.field=value`` overrides applied to its values, built (and validated) once."""
-    data = apply_overrides(preset_values(preset_name, task_name), overrides, section_types())
-    return _experiment_from_dict(data, defaults=True)
+    ``values``: ``{"preset", "task", "demos", ..., <method section>: {...}}``, partial when ``defaults`` (a
+    preset's values: missing fields keep the dataclass defaults), complete otherwise (a stored config: a
+    missing or unknown field is a :class:`ConfigError`). ``method_sections``: ``section -> dataclass`` of
+    the methods' own sections.
+    """
+    sections = {**CORE_SECTIONS, **method_sections}
+    data = apply_overrides(values, overrides, sections)
+    kwargs = field_values({"preset": str, "task": str, **sections}, data, "config", defaults=defaults)
+    methods = {name: kwargs.pop(name) for name in list(kwargs) if name not in RESERVED_SECTIONS}
+    return ExperimentConfig(**kwargs, methods=methods)
 
 
 KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False, "termination": "cut"}
@@ -330,10 +311,3 @@ def to_dict(obj: Any) -> Any:
     if isinstance(obj, ExperimentConfig):
         return {"preset": obj.preset, "task": obj.task, **{n: to_plain(v) for n, v in obj.sections().items()}}
     return to_plain(obj)
-
-
-def _experiment_from_dict(data: Any, *, defaults: bool) -> ExperimentConfig:
-    """An :class:`ExperimentConfig` from its flat dict; the method sections go into ``methods``."""
-    kwargs = field_values({"preset": str, "task": str, **section_types()}, data, "config", defaults=defaults)
-    methods = {name: kwargs.pop(name) for name in list(kwargs) if name not in ("preset", "task", *CORE_SECTIONS)}
-    return ExperimentConfig(**kwargs, methods=methods)

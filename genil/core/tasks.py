@@ -173,11 +173,16 @@ TASKS: dict[str, Task] = {
     for task in (
         Task("halfcheetah", "HalfCheetah-v5", "mujoco"),
         Task("hopper", "Hopper-v5", "mujoco"),
+        Task("walker2d", "Walker2d-v5", "mujoco"),
         Task("breakout", "ALE/Breakout-v5", "atari", mask_top_rows=7),
         Task("beamrider", "ALE/BeamRider-v5", "atari", mask_top_rows=16, mask_bottom_rows=12),
         Task("spaceinvaders", "ALE/SpaceInvaders-v5", "atari", mask_top_rows=8),
     )
 }
+
+
+PAPER_TASKS: tuple[str, ...] = ("halfcheetah", "hopper", "breakout", "beamrider", "spaceinvaders")
+"""The paper's five tasks (Table 1); :data:`TASKS` may hold more (walker2d: a MuJoCo task added as data)."""
 
 
 def get_task(name: str) -> Task:

@@ -50,11 +50,23 @@ def check_fields(obj: Any, section: str) -> None:
         _check(getattr(obj, item.name), hints[item.name], item.metadata, f"{section}.{item.name}")
 
 
-def _check(value: Any, hint: Any, metadata: typing.Mapping[str, Any], name: str) -> None:
-    optional = False
+def _without_none(hint: Any) -> tuple[Any, bool]:
+    """``X | None`` -> ``(X, True)``; any other annotation -> ``(hint, False)``."""
     if typing.get_origin(hint) in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
-        optional, hint = len(args) < len(typing.get_args(hint)), args[0]
+        return args[0], len(args) < len(typing.get_args(hint))
+    return hint, False
+
+
+def _literal_as_choices(hint: Any, metadata: typing.Mapping[str, Any]) -> tuple[Any, typing.Mapping[str, Any]]:
+    """``Literal["a", "b"]`` -> a string with choices ``("a", "b")``; other annotations unchanged."""
+    if typing.get_origin(hint) is typing.Literal:
+        return str, {**metadata, "choices": typing.get_args(hint)}
+    return hint, metadata
+
+
+def _check(value: Any, hint: Any, metadata: typing.Mapping[str, Any], name: str) -> None:
+    hint, optional = _without_none(hint)
     if value is None and optional:
         return
     if typing.get_origin(hint) is tuple:
@@ -63,8 +75,7 @@ def _check(value: Any, hint: Any, metadata: typing.Mapping[str, Any], name: str)
         for index, element in enumerate(value):
             _check(element, typing.get_args(hint)[0], metadata, f"{name}[{index}]")
         return
-    if typing.get_origin(hint) is typing.Literal:
-        hint, metadata = str, {**metadata, "choices": typing.get_args(hint)}
+    hint, metadata = _literal_as_choices(hint, metadata)
     if not _is_kind(value, hint) or not _in_bounds(value, metadata):
         raise ConfigError(f"{name} must be {_describe(hint, metadata, optional)}, got {value!r}")
 
@@ -90,13 +101,10 @@ def _in_bounds(value: Any, metadata: typing.Mapping[str, Any]) -> bool:
 def describe_kind(hint: Any, metadata: typing.Mapping[str, Any]) -> str:
     """What a field annotated ``hint`` with :func:`bounded` ``metadata`` takes, worded as its error states it
     (``an integer >= 1``, ``one of cut, absorbing``, ``a tuple, each a finite number in [0, 1]``)."""
-    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint)
-    if optional:
-        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    hint, optional = _without_none(hint)
     if typing.get_origin(hint) is tuple:
         return "a tuple, each " + describe_kind(typing.get_args(hint)[0], metadata) + (" (or None)" if optional else "")
-    if typing.get_origin(hint) is typing.Literal:
-        hint, metadata = str, {**metadata, "choices": typing.get_args(hint)}
+    hint, metadata = _literal_as_choices(hint, metadata)
     return _describe(hint, metadata, optional)
 
 

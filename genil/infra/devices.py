@@ -2,8 +2,8 @@
 
 The selected device runs reward learning (:func:`genil.core.reward.training.train_reward`), the learned-reward pass
 of the policy stage (:meth:`genil.core.reward.model.RewardModel.member_rewards` on a model moved there), every
-PPO (:func:`genil.pipeline.rollouts.make_ppo`: demonstrators and the policy stage), the loading of saved PPO
-models (demonstrator rollouts, :meth:`genil.pipeline.rl.TrainedPolicy.load`) and BC training
+PPO (:func:`genil.rl.ppo.make_ppo`: demonstrators and the policy stage), the loading of saved PPO
+models (demonstrator rollouts, :meth:`genil.rl.policy_training.TrainedPolicy.load`) and BC training
 (:func:`genil.core.cloning.train_bc`). Models come back to the CPU when training ends, so saved files,
 the extrapolation stage and single-observation acting do not depend on it. ``auto`` (the default)
 is ``cuda`` where torch sees a CUDA GPU, else ``cpu``; ``cuda`` without one is an error.

@@ -36,3 +36,9 @@ def unknown_name(kind: str, name: str, known: Sequence[str]) -> str:
     close = difflib.get_close_matches(name, known, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return f"unknown {kind} {name!r}{hint}; choose one of: {', '.join(known)}"
+
+def check_unique(flag: str, values: Sequence) -> None:
+    """Refuse a flag that lists a value twice: the same cell twice would run twice, at once with --jobs."""
+    repeated = sorted({v for v in values if list(values).count(v) > 1}, key=str)
+    if repeated:
+        raise GenilError(f"{flag} lists {', '.join(map(str, repeated))} more than once; give each once")

@@ -21,6 +21,9 @@ from genil.infra.errors import GenilError
 
 _UMASK_LOCK = threading.Lock()
 
+DEFAULT_RESULTS = Path("results")
+"""Where the tidy tables go unless ``--results-dir`` says otherwise."""
+
 
 def _umask() -> int:
     """This process's umask (read by setting it and back: there is no getter)."""

@@ -17,10 +17,10 @@ The :data:`CALIBRATION` methods (``oracle``: PPO on the true reward;
 the others' policy scores, run through the same policy stage and config;
 views show them apart, never ranked with the methods.
 
-The registry (:mod:`genil.configuration.registry`) maps names to
-``module:Class`` strings resolved on first use, so ``genil`` never imports
-``baselines``. A new method is one file with a class like :class:`genil.methods.genil.GenIL` plus
-one line in :data:`~genil.configuration.registry.REGISTRY`: the class owns its config
+The registry (:mod:`genil.methods.registry`) maps names to
+``module:Class`` strings resolved on first use, so no ``genil`` module imports
+``baselines`` statically (the registry loads them by name at run time). A new method is one file with a class like :class:`genil.methods.genil.GenIL` plus
+one line in :data:`~genil.methods.registry.REGISTRY`: the class owns its config
 (``config_sections``: section name -> frozen dataclass, which becomes part of
 every :class:`~genil.configuration.config.ExperimentConfig` and takes ``--set
 section.field=value``) and its presets (``preset_values(preset, task)``:
@@ -32,11 +32,12 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import torch
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.cloning import ClonedPolicy
 from genil.core.data import Demonstrations, StateOnlyDemos
 from genil.core.ranking import RankedSet
@@ -47,9 +48,6 @@ from genil.core.tasks import Task
 from genil.infra.devices import selected_device
 from genil.infra.errors import DataError
 from genil.infra.progress import Log
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 @dataclass

@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from genil.configuration.config import ExperimentConfig
 from genil.core.data import StateOnlyDemos
 from genil.core.genetic import GeneticConfig, breed, initial_ranked_set
 from genil.core.tasks import Task
 from genil.infra.progress import Log
 from genil.methods.base import LearnedReward, learn_reward
-
-if TYPE_CHECKING:  # the config imports method modules by name (the registry); they never import it back
-    from genil.configuration.config import ExperimentConfig
 
 
 class GenIL:

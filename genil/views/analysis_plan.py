@@ -32,16 +32,17 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.configuration.registry import PRESETS, REGISTRY
+from genil.configuration.presets import PRESETS
 from genil.core.tasks import TASKS
 from genil.estimators.paired import compare_paired, paired_verdict
 from genil.estimators.significance import AGGREGATE, holm_correct
 from genil.infra.errors import DataError, GenilError
 from genil.infra.results import DEMONSTRATORS_FILE, read_table, table_path
 from genil.infra.store import write_texts
-from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
+from genil.methods.registry import REGISTRY
+from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table, reading_notes
 from genil.views.reports import arm_name, comparison_rows, describe_unit, models_text, provenance, unit_means
-from genil.views.task_scale import CALIBRATED, SOURCE, calibrate, reading_notes, task_scales
+from genil.views.task_scale import CALIBRATED, SOURCE, calibrate, task_scales
 
 PLAN_FILE = "analysis.toml"
 GOOD_DEMO = "good_demo"

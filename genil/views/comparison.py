@@ -18,7 +18,7 @@ from genil.estimators.significance import AGGREGATE, compare_by_task
 from genil.infra.errors import DataError
 from genil.infra.results import table_path
 from genil.infra.store import write_texts
-from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table
+from genil.views.paired_report import METHOD_NOTE, MIXED_NOTE, mixed_table, primary_table, reading_notes
 from genil.views.reports import (
     CONFIDENCE,
     N_RESAMPLES,
@@ -33,7 +33,6 @@ from genil.views.reports import (
     provenance,
     unit_means,
 )
-from genil.views.task_scale import reading_notes
 
 
 def comparison_paths(results_dir: Path, preset: str, a: str, b: str, metric: str = SCORE) -> tuple[Path, Path]:

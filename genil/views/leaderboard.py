@@ -30,7 +30,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.configuration.registry import CALIBRATION
 from genil.estimators.nested import stratified_t_interval, t_interval
 from genil.estimators.paired import nesting
 from genil.estimators.significance import AGGREGATE
@@ -39,6 +38,7 @@ from genil.infra.provenance import mixed_hardware
 from genil.infra.results import load_runs, table_path
 from genil.infra.seeding import make_rng
 from genil.infra.store import write_text
+from genil.methods.registry import CALIBRATION
 from genil.views.reports import (
     BOARD_METRICS,
     CONFIDENCE,

@@ -1,17 +1,23 @@
 """Markdown for the paired comparison over demonstrators (:func:`genil.estimators.paired.compare_paired`).
 
 Shared by ``python -m genil compare`` (one metric, exploratory) and the
-pre-specified plan's report (:mod:`genil.views.analysis_plan`).
+pre-specified plan's report (:mod:`genil.views.analysis_plan`), with the lines
+(:func:`reading_notes`) that say what their numbers are read against: each
+task's scale, and beside a rank correlation what ranking the same trajectories
+by episode length alone scores.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from genil.views.reports import MISSING, ci_text, fmt, markdown_table
+from genil.infra.errors import DataError
+from genil.views.reports import LENGTH_ONLY, MISSING, ci_text, fmt, load_metric, markdown_table
+from genil.views.task_scale import CALIBRATED, task_scales
 
 METHOD_NOTE = (
     "diff = mean(a) − mean(b) over the demonstrators both ran on, each demonstrator's value the mean over its "
@@ -60,3 +66,29 @@ def mixed_table(result: pd.DataFrame, *, first: Sequence[str] = ()) -> str:
              p_text(r["mixed_p"]), r["mixed_note"]]
             for r in result.to_dict("records") if r["task"] != "aggregate"]
     return markdown_table(header, rows, "l" * (len(first) + 1) + "rrrl")
+
+
+def reading_notes(results_dir: Path, preset: str, method: str, rows: pd.DataFrame,
+                  demonstrators: Mapping[str, Sequence[int]]) -> list[str]:
+    """A report's lines on what its scores are read against, for the tasks and metrics of ``rows`` (tidy, the
+    compared rows): each task's scale where ``rows`` hold :data:`CALIBRATED`, and where they hold a Spearman the
+    mean ``spearman_length_only`` of ``method``'s runs on ``demonstrators`` (task -> seeds)."""
+    lines = []
+    scaled = {t: demonstrators[t] for t in demonstrators if t in set(rows.loc[rows["metric"] == CALIBRATED, "task"])}
+    if scaled:
+        lines.append(f"`{CALIBRATED}` = (R − R_random) / (R_oracle − R_random), one scale per task from its calibration "
+                     "runs on the planned demonstrators: "
+                     + "; ".join(s.describe() for s in task_scales(results_dir, preset, scaled).values()))
+    ranked = [t for t in demonstrators if t in set(rows.loc[rows["metric"].str.contains("spearman"), "task"])]
+    if ranked:
+        try:
+            length = load_metric(results_dir, preset, LENGTH_ONLY, methods=[method], tasks=ranked)
+        except DataError:  # runs made before the metric existed
+            return lines
+        means = {t: length.loc[(length["task"] == t) & length["demonstrator"].isin(list(demonstrators[t])),
+                               "value"].mean() for t in ranked}
+        lines.append(f"what ranking the same unseen trajectories by episode length alone scores (`{LENGTH_ONLY}`, mean "
+                     f"over `{method}`'s runs; read each Spearman against it): " + "; ".join(
+                         f"{t} {v:.3f}" if np.isfinite(v) else f"{t} — (every episode lasts as long)"
+                         for t, v in means.items()))
+    return lines

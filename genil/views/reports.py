@@ -15,7 +15,7 @@ Statistical units:
   first. ``unit="run"`` treats every run as independent (the seed-level
   analysis), and the views say so. Every report names its unit in its header.
 * **Calibration.** The ``oracle`` and ``random_reward`` rows
-  (:data:`genil.configuration.registry.CALIBRATION`) give each run a second normalisation
+  (:data:`genil.methods.registry.CALIBRATION`) give each run a second normalisation
   ``(R - R_random) / (R_oracle - R_random)`` (:func:`calibrated_scores`).
 * **Comparison**: :func:`comparison_rows` gives two arms' rows; the exploratory
   report is :mod:`genil.views.comparison`, the leaderboard
@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.configuration.registry import CALIBRATION, REGISTRY
 from genil.core.tasks import TASKS
 from genil.infra.errors import DataError
 from genil.infra.provenance import mixed_hardware
 from genil.infra.results import UNIT, describe_available, load_runs, table_path
+from genil.methods.registry import CALIBRATION, REGISTRY
 
 SCORE = "normalized_score"
 CORRELATIONS = ("spearman", "kendall", "partial_spearman_length")

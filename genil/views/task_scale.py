@@ -14,10 +14,6 @@ task cannot. It is an affine map of ``return_mean`` per task, so a paired test
 of two methods on it gives the p-value of the same test on ``return_mean``
 (size a plan on ``return_mean`` with ``python -m genil plan``); what the scale
 adds is units in which one equivalence margin means the same on every task.
-
-:func:`reading_notes` gives a report the lines that say what its numbers are read
-against: each task's scale, and beside a rank correlation what ranking the same
-trajectories by episode length alone scores.
 """
 
 from __future__ import annotations
@@ -29,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.configuration.registry import CALIBRATION
 from genil.infra.errors import DataError
-from genil.views.reports import LENGTH_ONLY, load_metric, unit_means
+from genil.methods.registry import CALIBRATION
+from genil.views.reports import load_metric, unit_means
 
 CALIBRATED = "calibrated_score"
 SOURCE = "return_mean"
@@ -91,29 +87,3 @@ def calibrate(rows: pd.DataFrame, scales: Mapping[str, TaskScale]) -> pd.DataFra
     for task, index in rows.groupby("task").indices.items():
         values[index] = scales[str(task)].apply(rows["value"].to_numpy(np.float64)[index])
     return rows.assign(value=values, metric=CALIBRATED)
-
-
-def reading_notes(results_dir: Path, preset: str, method: str, rows: pd.DataFrame,
-                  demonstrators: Mapping[str, Sequence[int]]) -> list[str]:
-    """A report's lines on what its scores are read against, for the tasks and metrics of ``rows`` (tidy, the
-    compared rows): each task's scale where ``rows`` hold :data:`CALIBRATED`, and where they hold a Spearman the
-    mean ``spearman_length_only`` of ``method``'s runs on ``demonstrators`` (task -> seeds)."""
-    lines = []
-    scaled = {t: demonstrators[t] for t in demonstrators if t in set(rows.loc[rows["metric"] == CALIBRATED, "task"])}
-    if scaled:
-        lines.append(f"`{CALIBRATED}` = (R − R_random) / (R_oracle − R_random), one scale per task from its calibration "
-                     "runs on the planned demonstrators: "
-                     + "; ".join(s.describe() for s in task_scales(results_dir, preset, scaled).values()))
-    ranked = [t for t in demonstrators if t in set(rows.loc[rows["metric"].str.contains("spearman"), "task"])]
-    if ranked:
-        try:
-            length = load_metric(results_dir, preset, LENGTH_ONLY, methods=[method], tasks=ranked)
-        except DataError:  # runs made before the metric existed
-            return lines
-        means = {t: length.loc[(length["task"] == t) & length["demonstrator"].isin(list(demonstrators[t])),
-                               "value"].mean() for t in ranked}
-        lines.append(f"what ranking the same unseen trajectories by episode length alone scores (`{LENGTH_ONLY}`, mean "
-                     f"over `{method}`'s runs; read each Spearman against it): " + "; ".join(
-                         f"{t} {v:.3f}" if np.isfinite(v) else f"{t} — (every episode lasts as long)"
-                         for t, v in means.items()))
-    return lines
