@@ -13,9 +13,10 @@ from genil.cli import main
 from genil.estimators.nested import effective_n, icc_oneway, stratified_t_interval, tost_p
 from genil.infra.errors import GenilError
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
-from genil.views.analysis_plan import load_plan, parse_demonstrators, write_plan_report
+from genil.views.analysis_plan import load_plan, parse_demonstrators
 from genil.views.comparison import comparison_paths, write_comparison
 from genil.views.leaderboard import write_leaderboard
+from genil.views.plan_report import write_plan_report
 from genil.views.planner import demonstrators_needed, dz_interval, paired_power
 from paper_figures.__main__ import main as figures_main
 

@@ -9,7 +9,8 @@ from scipy import stats as sps
 
 from genil.infra.errors import DataError
 from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
-from genil.views.analysis_plan import load_plan, write_plan_report
+from genil.views.analysis_plan import load_plan
+from genil.views.plan_report import write_plan_report
 from genil.views.task_scale import task_scales
 
 DEMONSTRATORS, CALIBRATION_SEEDS = 6, 5

@@ -145,7 +145,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from genil.views.comparison import write_comparison
 
     if args.plan is not None:
-        from genil.views.analysis_plan import default_plan_path, load_plan, write_plan_report
+        from genil.views.analysis_plan import default_plan_path, load_plan
+        from genil.views.plan_report import write_plan_report
 
         chosen = [f"--{name}" for name in ("a", "b", "metric", "unit") if getattr(args, name) is not None]
         if chosen:

@@ -1,7 +1,7 @@
 """Markdown for the paired comparison over demonstrators (:func:`genil.estimators.paired.compare_paired`).
 
 Shared by ``python -m genil compare`` (one metric, exploratory) and the
-pre-specified plan's report (:mod:`genil.views.analysis_plan`), with the lines
+pre-specified plan's report (:mod:`genil.views.plan_report`), with the lines
 (:func:`reading_notes`) that say what their numbers are read against: each
 task's scale, and beside a rank correlation what ranking the same trajectories
 by episode length alone scores.
