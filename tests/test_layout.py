@@ -99,6 +99,47 @@ def test_views_take_only_names_from_the_methods_layer():
     assert not {path: names for path, names in wrong.items() if names}
 
 
+def _module_graph() -> dict[str, set[str]]:
+    """Dotted module name -> the project modules it imports (statically, at any depth, type-hint-only ones too)."""
+    modules = {".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): path
+               for package in PACKAGES for path in _modules(package)}
+    return {name: {m for m in _imported_modules(path) if m in modules and m != name} for name, path in modules.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles of ``graph``: its strongly connected components of more than one module."""
+    order, low, stack, found = {}, {}, [], []
+
+    def visit(node: str) -> None:
+        order[node] = low[node] = len(order)
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if nxt not in order:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in stack:
+                low[node] = min(low[node], order[nxt])
+        if low[node] == order[node]:
+            component = stack[stack.index(node):]
+            del stack[stack.index(node):]
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in order:
+            visit(node)
+    return found
+
+
+def test_no_import_circle():
+    assert not _cycles(_module_graph())
+
+
+def test_the_circle_check_sees_circles():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert not _cycles({"a": {"b"}, "b": set()})
+
+
 def test_no_module_is_over_400_lines():
     long = {str(path.relative_to(ROOT)): n for package in PACKAGES for path in _modules(package)
             if (n := len(path.read_text().splitlines())) > MAX_LINES}

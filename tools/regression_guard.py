@@ -4,7 +4,8 @@ Shared by ``tests/test_regression_guard.py`` (the CI check and its sabotage
 tests), ``tests/test_reliability.py`` and ``tools/refresh_floors.py`` (the
 command that re-measures the bands).
 
-* Fixtures are named ``<task>_<preset>`` (``tests/data/manifest.json``): demo sets
+* Fixtures are named ``<task>_<preset>`` (a second demonstrator of one: ``<task>_<preset>_<seed>``;
+  ``tests/data/manifest.json``): demo sets
   written by ``python -m genil demos``, each with its task, preset, demonstrator
   seed, demo cache key, size and sha256. The ``smoke`` ones are quick; the ``small``
   ones are where a method's defining step shows: on ``halfcheetah_small`` GenIL's

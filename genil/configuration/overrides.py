@@ -1,5 +1,5 @@
-"""``--set section.field=value`` overrides: parsed by the fields' annotated types into a config dict, and read back
-as a run's parameter columns. Nothing is ``eval``-ed."""
+"""``--set section.field=value`` overrides, parsed by the fields' annotated types into a config dict. Nothing is
+``eval``-ed."""
 
 from __future__ import annotations
 
@@ -8,36 +8,19 @@ import dataclasses
 import difflib
 import typing
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from genil.configuration.dataclass_io import parse_value
 from genil.infra.errors import ConfigError
 
-if TYPE_CHECKING:
-    from genil.configuration.config import ExperimentConfig
 
-
-def _split_override(item: str) -> tuple[str, str]:
+def split_override(item: str) -> tuple[str, str]:
     """``"section.field=value"`` -> ``("section.field", "value")``, stripped."""
     key, sep, raw = item.partition("=")
     key, raw = key.strip(), raw.strip()
     if not sep or not key:
         raise ConfigError(f"override {item!r} must look like section.field=value, e.g. genetic.crossover_step=5")
     return key, raw
-
-
-def parameters(config: ExperimentConfig, overrides: typing.Iterable[str]) -> dict[str, Any]:
-    """``section.field -> value`` of every field ``overrides`` set, read from ``config`` (the one they resolved
-    into), so typed as the config holds it (int, float, bool, str or None; a tuple as its comma-joined text):
-    the parameter columns of a run (:data:`genil.infra.results.PARAMETERS_FILE`)."""
-    values: dict[str, Any] = {}
-    for item in overrides:
-        key, _ = _split_override(item)
-        value: Any = config
-        for name in key.split("."):
-            value = getattr(value, name)
-        values[key] = ",".join(str(v) for v in value) if isinstance(value, tuple) else value
-    return dict(sorted(values.items()))
 
 
 def _did_you_mean(name: str, known: typing.Iterable[str]) -> str:
@@ -56,7 +39,7 @@ def apply_overrides(data: dict[str, Any], overrides: typing.Iterable[str], secti
     data = copy.deepcopy(data)
     given: dict[str, str] = {}
     for item in overrides:
-        key, raw = _split_override(item)
+        key, raw = split_override(item)
         if key in given:  # which one wins would depend on the order, and the variant label hides it
             raise ConfigError(f"override {key} is given twice ({given[key]!r} and {raw!r}); give it once")
         given[key] = raw

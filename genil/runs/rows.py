@@ -1,14 +1,16 @@
-"""A run's tidy rows: per-metric run rows and per-trajectory extrapolation points (see :mod:`genil.infra.results`)."""
+"""A run's tidy rows: per-metric run rows, per-trajectory extrapolation points and its parameter row (see
+:mod:`genil.infra.results`)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from genil.configuration.config import ExperimentConfig
-from genil.configuration.overrides import parameters
+from genil.configuration.overrides import split_override
 from genil.core.data import DemoSet
 from genil.infra.provenance import HARDWARE_COLUMNS, UNRECORDED
 from genil.infra.results import (
@@ -16,6 +18,20 @@ from genil.infra.results import (
     RUN_COLUMNS,
 )
 from genil.runs.run_spec import RunSpec
+
+
+def parameters(config: ExperimentConfig, overrides: Iterable[str]) -> dict[str, Any]:
+    """``section.field -> value`` of every field ``overrides`` set, read from ``config`` (the one they resolved
+    into), so typed as the config holds it (int, float, bool, str or None; a tuple as its comma-joined text):
+    the parameter columns of a run (:data:`genil.infra.results.PARAMETERS_FILE`)."""
+    values: dict[str, Any] = {}
+    for item in overrides:
+        key, _ = split_override(item)
+        value: Any = config
+        for name in key.split("."):
+            value = getattr(value, name)
+        values[key] = ",".join(str(v) for v in value) if isinstance(value, tuple) else value
+    return dict(sorted(values.items()))
 
 
 def run_identity(spec: RunSpec, key: str) -> dict[str, Any]:
