@@ -39,7 +39,7 @@ bench: $(STAMP)
 	$(PY) -m pytest benchmarks --benchmark-only --benchmark-autosave -q
 
 lint: $(STAMP)
-	$(PY) -m ruff check genil baselines ablations paper_figures tests benchmarks
+	$(PY) -m ruff check genil baselines ablations paper_figures tests benchmarks tools
 
 clean:
 	rm -rf $(VENV) .pytest_cache .benchmarks
