@@ -42,8 +42,7 @@ def test_the_committed_decision_is_what_the_rule_writes_from_the_committed_pilot
     committed = (RESULTS / "small" / atari_budget.REPORT).read_text()
     copy = tmp_path / "atari_budget"
     (copy / "small").mkdir(parents=True)
-    for name in ("demonstrators.parquet",):
-        (copy / "small" / name).write_bytes((RESULTS / "small" / name).read_bytes())
+    (copy / "small" / "demonstrators.parquet").write_bytes((RESULTS / "small" / "demonstrators.parquet").read_bytes())
     text = write_decision(copy)
     assert text.replace(str(copy), "results/atari_budget") == committed
 

@@ -81,7 +81,6 @@ def gpu_notice(specs: Sequence[RunSpec], options: GridOptions, device: str) -> s
             "cells run the extrapolation stage only (--policy-on-cpu runs the policy stage on the CPU anyway)")
 
 
-
 def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], preset: str,
            overrides: Sequence[str] = (), variant: str | None = None,
            demo_seeds: Sequence[int] | None = None, demos: str | None = None) -> list[RunSpec]:
@@ -123,7 +122,6 @@ def expand(tasks: Sequence[str], methods: Sequence[str], seeds: Sequence[int], p
 def _execute(run: RunContext, options: GridOptions) -> RunResult:
     return execute(run, options.stage_of(run.spec, selected_device()), results_dir=options.results_dir,
                    cache_dir=options.cache_dir, command=options.command, quiet=options.quiet)
-
 
 
 def prepare_demos(runs: Sequence[RunContext], options: GridOptions, jobs: int = 1) -> list[DemoSet | None]:
