@@ -187,26 +187,34 @@ def equivalence_lines() -> tuple[list[str], bool | None]:
              f"one-sided Welch t-tests within ±{check['margin']:.0%} of the SB3 arm's mean at alpha "
              f"{check['alpha']:g}. The control must pass, or nothing is decided.", ""]
     have = {"numpy": len(numpy_arm), "sb3": len(sb3_arm), "control": len(control)}
-    if any(have[name] < len(check[name]) for name in have):
-        lines.append("**Not run yet**: " + ", ".join(f"{name} {have[name]} of {len(check[name])} demonstrators"
-                                                     for name in have) + ". Commands: `python -m genil demos --task "
-                     "hopper --preset small --demo-seeds $(seq 10 24) --set demos.ppo.backend=numpy --results-dir "
-                     "benchmarks/ppo_parity` (the control is the second confirmatory run's own demonstrators).")
-        return lines + [""], None
-    margin = check["margin"] * float(sb3_arm.mean())
+    complete = {name: have[name] == len(check[name]) for name in have}
+    if not all(complete.values()):
+        lines += ["**Not run yet**: " + ", ".join(f"{name} {have[name]} of {len(check[name])} demonstrators"
+                                                  for name in have) + ". Commands: `python -m genil demos --task "
+                  "hopper --preset small --demo-seeds $(seq 10 24) --set demos.ppo.backend=numpy --results-dir "
+                  "benchmarks/ppo_parity` (the control is the second confirmatory run's own demonstrators).", ""]
     rows, passed = [], {}
-    for name, arm in (("control (sb3)", control), ("numpy", numpy_arm)):
+    for name, key, arm in (("control (sb3)", "control", control), ("numpy", "numpy", numpy_arm)):
+        if not (complete[key] and complete["sb3"]):  # an arm is tested only once all its demonstrators exist
+            continue
+        margin = check["margin"] * float(sb3_arm.mean())
         result = welch_tost(arm.to_numpy(), sb3_arm.to_numpy(), margin)
         passed[name] = result["p"] < check["alpha"]
         rows.append([name, f"{fmt(arm.mean(), 1)} (n={len(arm)})", f"{fmt(sb3_arm.mean(), 1)} (n={len(sb3_arm)})",
                      f"{fmt(result['diff'], 1)} [{fmt(result['low'], 1)}, {fmt(result['high'], 1)}]",
                      f"±{fmt(margin, 1)}", f"{result['p']:.3g}", "equivalent" if passed[name] else "not shown"])
-    verdict = None if not passed["control (sb3)"] else passed["numpy"]
-    lines += [markdown_table(["arm", "mean", "sb3 arm mean", "diff [90 % CI]", "margin", "TOST p", "result"], rows,
-                             "lrrrrrl"), "",
-              {None: "**Not decided**: the control does not pass, so this check cannot tell a backend from seeds.",
-               True: "**numpy is equivalent to SB3 on Hopper**: Hopper's policy stage may use it.",
-               False: "**Equivalence not shown**: Hopper keeps SB3's update."}[verdict], ""]
+    if rows:
+        lines += [markdown_table(["arm", "mean", "sb3 arm mean", "diff [90 % CI]", "margin", "TOST p", "result"],
+                                 rows, "lrrrrrl"), ""]
+    control_passes = passed.get("control (sb3)")
+    verdict = passed.get("numpy") if control_passes else None
+    if control_passes is False:
+        lines += ["**Not decided**: the control does not pass, so this check cannot tell a backend from seeds.", ""]
+    elif verdict is None and rows:
+        lines += ["**Not decided yet**: the control passes; the numpy arm is not complete.", ""]
+    elif verdict is not None:
+        lines += [{True: "**numpy is equivalent to SB3 on Hopper**: Hopper's policy stage may use it.",
+                   False: "**Equivalence not shown**: Hopper keeps SB3's update."}[verdict], ""]
     return lines, verdict
 
 

@@ -13,6 +13,10 @@ per method the demonstrator-normalised score and the calibrated score
 ``(R - R_random) / (R_oracle - R_random)`` (mean over units). The paper's
 published numbers follow in a separate, labelled table
 (:mod:`paper_figures.literature`), never in a measured column.
+
+The rows may come from several results folders (e.g. the MuJoCo runs from one, the Atari runs from another),
+each task from one of them. A task with runs but no policy rows whose policy stage needs a GPU at the preset
+(Atari above ``smoke``) shows "needs a GPU" in its cells, not an empty row.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import pandas as pd
 
 from genil.core.tasks import get_task
 from genil.estimators.paired import demonstrator_means, nesting
+from genil.infra.errors import DataError
 from genil.infra.results import load_runs, table_path
 from genil.infra.store import DEFAULT_RESULTS, write_text
 from genil.methods.registry import CALIBRATION
@@ -33,11 +38,11 @@ from genil.views.reports import (
     MISSING,
     SCORE,
     calibrated_scores,
-    load_metric,
     markdown_table,
     order_methods,
     order_tasks,
     provenance,
+    select,
     unit_columns,
     unit_means,
 )
@@ -45,6 +50,7 @@ from paper_figures import literature
 from paper_figures.style import method_label, task_label
 
 METRIC = "return_mean"
+NEEDS_GPU = "needs a GPU"
 Cells = dict[str, dict[str, tuple[float, float, int | None]]]
 """``cells[task][method] == (mean, std, n)``; ``n`` is None for literature values."""
 
@@ -105,11 +111,15 @@ def number(value: float, decimals: int | None = None) -> str:
     return f"{value:.{places}f}"
 
 
-def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool, bold: bool = True) -> list[tuple[str, bool]]:
+def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool, bold: bool = True,
+               gpu_tasks: Sequence[str] = ()) -> list[tuple[str, bool]]:
     """(text, bold) per column of one task row: Avg, Std[, n] per method; bold marks the best Avg (if ``bold``).
 
-    Literature cells (``n is None``) keep the paper's one decimal; measured ones get adaptive decimals.
+    Literature cells (``n is None``) keep the paper's one decimal; measured ones get adaptive decimals. A task of
+    ``gpu_tasks`` reads :data:`NEEDS_GPU` in every Avg.
     """
+    if task in gpu_tasks:
+        return [cell for _ in methods for cell in [(NEEDS_GPU, False)] + [(MISSING, False)] * (2 if with_n else 1)]
     row = cells.get(task, {})
     means = [row[m][0] for m in methods if m in row]
     best = max(means) if means and bold else np.nan
@@ -123,14 +133,17 @@ def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool, bo
     return out
 
 
-def markdown(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, bold: bool = True) -> str:
+def markdown(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, bold: bool = True,
+             gpu_tasks: Sequence[str] = ()) -> str:
     header = ["Task"] + [f"{method_label(m)} {c}" for m in methods for c in (("Avg", "Std", "n") if with_n else ("Avg", "Std"))]
-    rows = [[task_label(t)] + [f"**{text}**" if best else text for text, best in _row_cells(cells, t, methods, with_n, bold)]
+    rows = [[task_label(t)] + [f"**{text}**" if best else text
+                               for text, best in _row_cells(cells, t, methods, with_n, bold, gpu_tasks)]
             for t in tasks]
     return markdown_table(header, rows)
 
 
-def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, comment: str) -> str:
+def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, comment: str,
+          gpu_tasks: Sequence[str] = ()) -> str:
     """A booktabs ``tabular`` (no float, so it can be ``\\input`` into any table); a midrule between domains."""
     width = 3 if with_n else 2
     columns = "@{}l" + "r" * (width * len(methods)) + "@{}"
@@ -142,7 +155,8 @@ def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bo
     for i, task in enumerate(tasks):
         if i and get_task(task).domain != get_task(tasks[i - 1]).domain:
             lines.append(r"\midrule")
-        body = [rf"\textbf{{{text}}}" if bold else text for text, bold in _row_cells(cells, task, methods, with_n)]
+        body = [rf"\textbf{{{text}}}" if bold else text
+                for text, bold in _row_cells(cells, task, methods, with_n, gpu_tasks=gpu_tasks)]
         lines.append(f"{task_label(task)} & {' & '.join(body)} \\\\".replace(MISSING, "--"))
     lines += [r"\bottomrule", r"\end{tabular}", ""]
     return "\n".join(lines)
@@ -179,26 +193,53 @@ def normalised_block(runs: pd.DataFrame, tasks: Sequence[str], methods: Sequence
             f"({MISSING} without calibration rows); both the mean over units (seeds).\n\n" + markdown_table(header, rows))
 
 
-def _location_flags(results_dir: Path, preset: str, out_dir: Path) -> str:
+def _location_flags(results_dirs: Sequence[Path], preset: str, out_dir: Path) -> str:
     """The ``--results-dir`` and ``--out`` that regenerate a table written away from the default folders."""
-    flags = "" if Path(results_dir) == DEFAULT_RESULTS else f" --results-dir {results_dir}"
+    flags = "" if list(map(Path, results_dirs)) == [DEFAULT_RESULTS] else " --results-dir " + " ".join(map(str, results_dirs))
     return flags + ("" if Path(out_dir) == Path("paper_figures") / preset else f" --out {out_dir}")
 
 
-def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
+def combined_runs(results_dirs: Sequence[Path], preset: str) -> pd.DataFrame:
+    """The default-variant runs of ``preset`` from every folder of ``results_dirs``, one table; a task with runs in
+    two of them is a :class:`DataError` (a row of the table comes from one run)."""
+    tables, home = [], {}
+    for results_dir in results_dirs:
+        runs = load_runs(results_dir, preset)
+        for task in sorted(runs["task"].unique()):
+            if task in home:
+                raise DataError(f"task {task!r} has runs in both {home[task]} and {results_dir}; a row of Table 1 "
+                                "comes from one run: give the folders whose tasks do not overlap, or --tasks")
+            home[task] = results_dir
+        tables.append(runs)
+    return pd.concat(tables, ignore_index=True)
+
+
+def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, tasks: Sequence[str] | None = None,
           methods: Sequence[str] | None = None) -> list[Path]:
-    """Write ``table1_<preset>.md``, ``table1_<preset>.tex`` and ``table1_literature.tex`` into ``out_dir``."""
-    rows = load_metric(results_dir, preset, METRIC, tasks=tasks, methods=methods)
-    task_list = order_tasks(rows["task"])
-    method_list = order_methods(set(rows["method"]) - set(CALIBRATION))
-    runs = load_runs(results_dir, preset)
-    runs = runs[runs["task"].isin(task_list)]  # every method's rows: the calibration needs them whatever is shown
+    """Write ``table1_<preset>.md``, ``table1_<preset>.tex`` and ``table1_literature.tex`` into ``out_dir``, from
+    the runs of one results folder or several (each task from one)."""
+    results_dirs = [results_dirs] if isinstance(results_dirs, (str, Path)) else list(results_dirs)
+    runs = select(combined_runs(results_dirs, preset), what=f"results of preset {preset!r}", tasks=tasks)
+    policy = runs[runs["metric"] == METRIC]
+    gpu_tasks = [t for t in order_tasks(runs["task"])
+                 if t not in set(policy["task"]) and get_task(t).policy_needs_gpu(preset)]
+    if policy.empty and not gpu_tasks:
+        raise DataError(f"no {METRIC!r} rows for preset {preset!r} in {', '.join(map(str, results_dirs))}; policy "
+                        "metrics need `--stage policy` or `--stage all`")
+    task_list = order_tasks([*set(policy["task"]), *gpu_tasks])
+    shown = select(runs[runs["task"].isin(task_list)], what=f"results of preset {preset!r}", methods=methods)
+    method_list = order_methods(set(shown["method"]) - set(CALIBRATION))
+    rows = policy[policy["method"].isin(shown["method"])]
     cells = measured_cells(rows)
     missing = missing_values(rows)
     for line in missing:
         print(f"table1: {line}", file=sys.stderr)
     all_cells = measured_cells(runs[runs["metric"] == METRIC])
-    source = f"`{table_path(results_dir, preset)}` ({provenance(rows)})"
+    counted = pd.concat([rows, shown[shown["task"].isin(gpu_tasks)]])
+    source = "; ".join(f"`{table_path(d, preset)}`" for d in results_dirs) + f" ({provenance(counted)})"
+    gpu_note = ([f"{', '.join(task_label(t) for t in gpu_tasks)}: at preset `{preset}` the policy stage (CNN PPO) "
+                 f"{NEEDS_GPU}, so only the extrapolation stage ran here (Figure 3, the leaderboard).", ""]
+                if gpu_tasks else [])
     lit_methods = order_methods(m for row in literature.TABLE1.values() for m in row)
     lit_tasks = order_tasks(literature.TABLE1)
     text = "\n".join([
@@ -208,19 +249,20 @@ def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str]
         "over demonstrators, each demonstrator's value the mean over its seeds × PPO models; n = number of "
         "demonstrators (the independent unit); best mean per task in bold.",
         f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}"
-        f"{_location_flags(results_dir, preset, out_dir)}`.",
+        f"{_location_flags(results_dirs, preset, out_dir)}`.",
         "",
-        markdown(cells, task_list, method_list, with_n=True),
+        markdown(cells, task_list, method_list, with_n=True, gpu_tasks=gpu_tasks),
+        *gpu_note,
         *([f"Not counted in n (no finite value): {'; '.join(missing)}.", ""] if missing else []),
         "## Units per cell",
         "",
-        nesting_block(rows, task_list, method_list),
+        nesting_block(rows, [t for t in task_list if t not in gpu_tasks], method_list),
         "## Calibration (not ranked)",
         "",
         calibration_block(all_cells, task_list),
         "## Normalised scores",
         "",
-        normalised_block(runs, task_list, method_list),
+        normalised_block(runs, [t for t in task_list if t not in gpu_tasks], method_list),
         "## Published numbers (literature values, not measured here)",
         "",
         f"{literature.SOURCE}.",
@@ -231,7 +273,8 @@ def write(results_dir: Path, preset: str, out_dir: Path, *, tasks: Sequence[str]
     paths = [
         write_text(out_dir / f"table1_{preset}.md", text),
         write_text(out_dir / f"table1_{preset}.tex",
-                   latex(cells, task_list, method_list, True, f"Table 1, measured, preset {preset}; {source}")),
+                   latex(cells, task_list, method_list, True, f"Table 1, measured, preset {preset}; {source}",
+                         gpu_tasks)),
         write_text(out_dir / "table1_literature.tex",
                    latex(literature_cells(), lit_tasks, lit_methods, False, f"LITERATURE VALUES, not measured: {literature.SOURCE}")),
     ]

@@ -52,3 +52,23 @@ def test_a_pilot_with_missing_checkpoints_is_one_clear_error():
     cut = table[~((table["task"] == "breakout") & (table["checkpoint"] == 150))]
     with pytest.raises(atari_budget.DataError, match="not every 10th update of 300"):
         atari_budget.pilot_curve(cut, "breakout")
+
+
+@pytest.mark.parametrize("game", atari_budget.GAMES)
+def test_the_small_preset_trains_each_game_for_the_budget_its_pilot_decided(game):
+    from genil.configuration.presets import ATARI_TUNING
+    from genil.infra.errors import ConfigError
+    from genil.methods.registry import preset
+
+    curve = atari_budget.pilot_curve(atari_budget.demonstrator_table.load(RESULTS, "small"), game)
+    budget = None if curve is None else decide(curve)
+    if budget is None or budget.updates is None:
+        assert game not in ATARI_TUNING, "a budget no pilot decided"
+        with pytest.raises(ConfigError, match=f"Atari task '{game}' has no small preset"):
+            preset("small", game)
+        return
+    demos = preset("small", game).demos
+    assert (demos.updates, demos.bad_checkpoint, demos.good_checkpoint, demos.checkpoint_every) == (
+        budget.updates, budget.bad, budget.good, atari_budget.EVERY)
+    assert demos.unseen_checkpoints == budget.unseen()
+    assert demos.min_room_above_good == 1.3 and demos.ppo.channels_last

@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from genil.configuration.presets import PRESETS
+from genil.configuration.presets import PRESETS, defines
 from genil.core.tasks import TASKS
 from genil.infra.errors import ConfigError, GenilError
 from genil.methods.registry import config_from_dict, preset, resolve_config
@@ -11,6 +11,10 @@ from genil.methods.registry import config_from_dict, preset, resolve_config
 @pytest.mark.parametrize("name", PRESETS)
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_preset_resolves_for_every_task_and_round_trips(name, task):
+    if not defines(name, task):
+        with pytest.raises(ConfigError, match="has no small preset"):  # its pilot did not learn (Atari budget rule)
+            preset(name, task)
+        return
     config = preset(name, task)
     assert config.preset == name and config.task == task
     assert config_from_dict(config.to_dict()) == config

@@ -224,3 +224,51 @@ def test_skip_recorded_needs_demonstrator_rows_to_check_against(smoke_results, t
     code, _, err = _cli(capsys, "grid", "--tasks", "halfcheetah", "--methods", "bc", "--seeds", "0", "--preset", "smoke",
                         "--skip-recorded", "--results-dir", str(results), "--cache-dir", str(smoke_results.cache_dir))
     assert code == 2 and "no rows for halfcheetah demonstrator 0" in err and "python -m genil demos --task halfcheetah" in err
+
+
+def test_a_set_larger_than_a_part_is_archived_in_parts_and_restores_to_the_same_bytes(tmp_path, capsys, monkeypatch):
+    from genil.demos import archive
+
+    monkeypatch.setattr(archive, "PART_BYTES", 40_000)
+    cache, results = _cache_with(tmp_path, "cache"), tmp_path / "results"
+    argv = ("demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+            "--results-dir", str(results), "--cache-dir", str(cache))
+    code, out, err = _cli(capsys, *argv)
+    assert code == 0, err
+    folder = results / "smoke" / "demo_sets" / "halfcheetah"
+    parts = sorted(folder.iterdir())
+    size = FIXTURE.stat().st_size
+    assert [p.name for p in parts] == [f"{KEY}.npz.part{i:03d}" for i in range(-(-size // 40_000))]
+    assert all(p.stat().st_size <= 40_000 for p in parts) and sum(p.stat().st_size for p in parts) == size
+    assert out.splitlines()[:len(parts)] == [str(p) for p in parts]
+    assert _cli(capsys, *argv)[:2] == (0, out), "archiving again finds the same parts and writes nothing"
+    elsewhere = tmp_path / "fresh-cache"
+    code, out, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                          "--cache-dir", str(elsewhere))
+    assert code == 0 and "1 of 1 archived demo sets restored" in out, err
+    restored = demos_dir(elsewhere, get_task("halfcheetah"), SMOKE.demos, 0) / "demos.npz"
+    assert file_sha256(restored) == file_sha256(FIXTURE)
+
+
+@pytest.mark.parametrize("damage", ["missing", "edited"])
+def test_a_set_with_a_missing_or_edited_part_is_not_restored(tmp_path, capsys, monkeypatch, damage):
+    from genil.demos import archive
+
+    monkeypatch.setattr(archive, "PART_BYTES", 40_000)
+    results = tmp_path / "results"
+    assert _cli(capsys, "demos", "archive", "--task", "halfcheetah", "--demo-seeds", "0", "--preset", "smoke",
+                "--results-dir", str(results), "--cache-dir", str(_cache_with(tmp_path, "cache")))[0] == 0
+    part = results / "smoke" / "demo_sets" / "halfcheetah" / f"{KEY}.npz.part001"
+    if damage == "missing":
+        part.unlink()
+    else:
+        data = bytearray(part.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        part.write_bytes(bytes(data))
+    elsewhere = tmp_path / "fresh-cache"
+    code, _, err = _cli(capsys, "demos", "restore", "--preset", "smoke", "--results-dir", str(results),
+                        "--cache-dir", str(elsewhere))
+    last = -(-FIXTURE.stat().st_size // 40_000) - 1
+    expected = f"part 001 of 000-{last:03d} is missing" if damage == "missing" else "(joined from its parts) is truncated"
+    assert code != 0 and expected in err and "take the" in err and "/tmp" not in err.split(str(results))[0]
+    assert not (elsewhere / "demos").exists(), "nothing is written"

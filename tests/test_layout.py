@@ -198,11 +198,12 @@ def test_configuration_loads_no_method():
              "for m in pkgutil.iter_modules(c.__path__):\n"
              "    importlib.import_module(f'genil.configuration.{m.name}')\n"
              "from genil.configuration.config import build_config\n"
-             "from genil.configuration.presets import PRESETS, core_preset_values\n"
+             "from genil.configuration.presets import PRESETS, core_preset_values, defines\n"
              "from genil.core.tasks import TASKS\n"
              "for p in PRESETS:\n"
              "    for t in TASKS:\n"
-             "        build_config(core_preset_values(p, t), {})\n"
+             "        if defines(p, t):\n"
+             "            build_config(core_preset_values(p, t), {})\n"
              "print(sorted(m for m in sys.modules if m.startswith(('genil.methods', 'baselines'))))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]"

@@ -289,3 +289,43 @@ def test_figure5_without_curves_is_a_clear_error(tmp_path, capsys) -> None:
     (tmp_path / "small").mkdir()
     assert main(["figure5", "--preset", "small", "--results-dir", str(tmp_path), "--out", str(tmp_path)]) == 2
     assert "no PPO curves for preset 'small'" in capsys.readouterr().err
+
+
+def _extrapolation_only(results: Path, task: str) -> Path:
+    """A results folder whose ``task`` has extrapolation rows and no policy rows (Atari on the CPU)."""
+    from genil.infra.results import RUN_COLUMNS, RUN_KEY, table_path, upsert
+
+    rows = [{"preset": "small", "task": task, "method": method, "variant": "default", "code_version": "synthetic",
+             "demonstrator": seed % 3, "seed": seed, "config_hash": f"{method}{seed}", "trial": 0,
+             "stage": "extrapolation", "metric": "spearman", "value": 0.5}
+            for method in ("genil", "trex") for seed in range(4)]
+    upsert(table_path(results, "small"), pd.DataFrame(rows, columns=list(RUN_COLUMNS)), RUN_KEY, RUN_COLUMNS)
+    return results
+
+
+def test_table1_joins_results_folders_and_marks_a_policy_stage_that_needs_a_gpu(synthetic_results, tmp_path,
+                                                                                 markdown_tables, capsys) -> None:
+    atari = _extrapolation_only(tmp_path / "atari", "beamrider")
+    out = tmp_path / "out"
+    assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(atari),
+                 "--out", str(out)]) == 0
+    text = (out / "table1_small.md").read_text()
+    measured = markdown_tables(text)[0]
+    assert [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout", "Beamrider"]
+    beamrider = measured[-1]
+    assert beamrider[1::3] == ["needs a GPU"] * (len(beamrider) // 3) and set(beamrider[2::3]) == {"—"}
+    assert "Beamrider: at preset `small` the policy stage (CNN PPO) needs a GPU" in text
+    assert f"--results-dir {synthetic_results} {atari}" in text
+    assert "needs a GPU" in (out / "table1_small.tex").read_text()
+    capsys.readouterr()
+    assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(synthetic_results),
+                 "--out", str(out)]) == 2
+    assert "task 'breakout' has runs in both" in capsys.readouterr().err
+
+
+def test_a_mujoco_task_without_policy_rows_is_left_out_of_table1(synthetic_results, tmp_path, markdown_tables) -> None:
+    hopper = _extrapolation_only(tmp_path / "hopper", "hopper")
+    assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(hopper),
+                 "--out", str(tmp_path / "out")]) == 0
+    measured = markdown_tables((tmp_path / "out" / "table1_small.md").read_text())[0]
+    assert [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout"]

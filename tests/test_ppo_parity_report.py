@@ -51,3 +51,33 @@ def test_the_equivalence_check_is_statsmodels_welch_tost_and_refuses_to_decide_w
     numpy_rows = parity.curves(parity.PARITY_TABLE, "hopper", "numpy").reindex(parity.EQUIVALENCE["numpy"]).dropna()
     if len(numpy_rows) < len(parity.EQUIVALENCE["numpy"]):
         assert verdict is None and any(line.startswith("**Not run yet**") for line in lines)
+
+
+
+def test_the_control_is_tested_once_its_arms_are_complete_and_alone_decides_nothing(tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    parity = _parity_module()
+    check = parity.EQUIVALENCE
+    second = tmp_path / "demonstrators.parquet"
+    second.touch()
+    parity.SECOND_CONFIRMATORY_TABLE = second
+    spread = 1400.0 + 40.0 * (np.arange(15) % 5)  # per demonstrator: its mean true return over the checkpoints
+    arms = {"sb3": pd.Series(spread, index=check["sb3"]), "numpy": pd.Series(dtype=float)}
+
+    def curves(table, task, backend=None):
+        if table == second:
+            return arms["control"].to_frame("curve")
+        return arms["numpy" if backend == "numpy" else "sb3"].to_frame("curve")
+
+    parity.curves = curves
+    for control, shown in ((spread[::-1], "equivalent"), (spread + 2000.0, "not shown")):
+        arms["control"] = pd.Series(control, index=check["control"])
+        lines, verdict = parity.equivalence_lines()
+        text = "\n".join(lines)
+        assert verdict is None and "**Not run yet**: numpy 0 of 15" in text
+        assert f"| control (sb3) | {control.mean():.1f} (n=15) |" in text and text.count("| numpy |") == 0
+        assert f"| {shown} |" in text
+        assert ("the control passes; the numpy arm is not complete" in text) == (shown == "equivalent")
+        assert ("the control does not pass" in text) == (shown == "not shown")

@@ -375,3 +375,77 @@ def test_the_true_reward_is_unscaled_by_default():
     assert not config.scale_true_reward
     trained = rl.train_policy(get_task("hopper"), config, seed=0, log=lambda _m: None)
     assert trained.obs_normalizer is None  # no VecNormalize: the rewards go to PPO as the env gives them
+
+
+@pytest.mark.parametrize("task_name", ["hopper", "halfcheetah"])
+def test_fixed_horizon_training_lets_no_fall_end_a_training_episode(task_name):
+    """policy.fixed_horizon_training: every training episode lasts the horizon; off, Hopper's early PPO falls."""
+    horizon = 60
+    config = dataclasses.replace(preset("smoke", task_name).policy, updates=2, max_episode_steps=horizon,
+                                 reward_scaling="none")
+    task = get_task(task_name)
+    lengths = {}
+    for fixed in (False, True):
+        trained = rl.train_policy(task, dataclasses.replace(config, fixed_horizon_training=fixed), seed=0,
+                                  log=lambda _m: None, reward_fn=lambda s: np.ones(len(s)))
+        lengths[fixed] = [e["length"] for e in trained.episodes]
+    assert lengths[True] and set(lengths[True]) == {horizon}
+    if task.terminates_when_unhealthy:
+        assert min(lengths[False]) < horizon, "the standard env ends an episode at a fall"
+    else:
+        assert lengths[False] == lengths[True], "a task that never falls is unchanged"
+
+
+def test_fixed_horizon_training_is_left_out_of_keys_at_its_default():
+    from genil.configuration.config import key_data
+
+    config = preset("small", "hopper")
+    assert "fixed_horizon_training" not in key_data(config)["policy"]
+    changed = dataclasses.replace(config, policy=dataclasses.replace(config.policy, fixed_horizon_training=True))
+    assert key_data(changed)["policy"]["fixed_horizon_training"] is True
+
+
+def _atari_ppo_and_batch(channels_last: bool):
+    from genil.rl.ppo import make_ppo
+
+    task = get_task("breakout")
+    ppo = dataclasses.replace(preset("smoke", "breakout").demos.ppo, channels_last=channels_last)
+    model = make_ppo(task, task.make_vec_env(2, 0, training=True), ppo, seed=0)
+    rng = np.random.default_rng(0)
+    frames = [model.env.reset()]
+    for _ in range(15):
+        frames.append(model.env.step(rng.integers(model.action_space.n, size=2))[0])
+    obs, _ = model.policy.obs_to_tensor(np.concatenate(frames))
+    return model, obs, torch.as_tensor(rng.integers(model.action_space.n, size=len(obs)))
+
+
+def test_a_channels_last_cnn_computes_the_update_of_the_contiguous_one_within_float_tolerance():
+    """ppo.channels_last changes where the CNN's weights lie in memory, not what PPO computes from them."""
+    outputs = {}
+    for channels_last in (False, True):
+        model, obs, actions = _atari_ppo_and_batch(channels_last)
+        policy = model.policy
+        conv = policy.features_extractor.cnn[0].weight
+        assert conv.is_contiguous(memory_format=torch.channels_last) is channels_last
+        assert not conv.is_contiguous() if channels_last else conv.is_contiguous()
+        assert all(p is q for p, q in zip(policy.optimizer.param_groups[0]["params"], policy.parameters(), strict=True))
+        values, log_prob, entropy = policy.evaluate_actions(obs, actions)
+        policy.optimizer.zero_grad()
+        (log_prob.sum() + values.square().sum() + entropy.sum()).backward()
+        outputs[channels_last] = [log_prob.detach(), values.detach(), *(p.grad.clone() for p in policy.parameters())]
+    for contiguous, channels_last in zip(outputs[False], outputs[True], strict=True):
+        scale = float(contiguous.abs().max()) or 1.0
+        np.testing.assert_allclose(channels_last.numpy(), contiguous.numpy(), rtol=0, atol=1e-5 * scale)
+
+
+def test_a_channels_last_cnn_stays_channels_last_through_training():
+    model, _obs, _actions = _atari_ppo_and_batch(True)
+    model.learn(total_timesteps=2 * model.n_steps)
+    assert model.policy.features_extractor.cnn[0].weight.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_channels_last_is_refused_on_a_mujoco_task():
+    from genil.methods.registry import resolve_config
+
+    with pytest.raises(ConfigError, match="demos.ppo.channels_last is for Atari's CNN"):
+        resolve_config("smoke", "hopper", ["demos.ppo.channels_last=true"])

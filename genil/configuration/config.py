@@ -42,7 +42,9 @@ class PPOConfig:
 
     ``backend``: ``sb3`` (SB3's ``PPO``, every task) or ``numpy`` (SB3's ``PPO`` with its minibatch update
     computed in NumPy, :mod:`genil.rl.ppo_numpy`: the same algorithm, several times faster per CPU-second
-    on MuJoCo's MLP policies; MuJoCo only, always on the CPU).
+    on MuJoCo's MLP policies; MuJoCo only, always on the CPU). ``channels_last`` (Atari only): the CNN's
+    weights in channels-last memory, so its convolutions run on the faster kernels (~1.4x the CPU update of
+    a Nature CNN minibatch; ``benchmarks/test_bench_atari.py``); the same update within float tolerance.
     """
 
     n_steps: int = bounded(2048, ge=2, why="(a rollout needs more than one step)")  # steps per env per update
@@ -55,6 +57,7 @@ class PPOConfig:
     ent_coef: float = bounded(0.0, ge=0)  # entropy bonus weight
     log_std_init: float = 0.0  # initial log std of the Gaussian policy (MuJoCo only)
     backend: Literal["sb3", "numpy"] = "sb3"  # sb3, or numpy: the same update in NumPy (MuJoCo)
+    channels_last: bool = False  # the CNN's weights channels-last (Atari)
 
     def __post_init__(self) -> None:
         check_fields(self, "ppo")
@@ -167,6 +170,11 @@ class PolicyConfig(_UpdateBudget):
     the true reward (the ``oracle``) sees it scaled by the running std of its
     discounted return, as SB3's ``VecNormalize`` scales rewards (and as the
     demonstrators' PPO sees it); off, the true reward is given unscaled.
+    ``fixed_horizon_training`` (a diagnostic, for every method alike): PPO
+    trains in an env that does not end an episode when the body falls (on a
+    task that :attr:`~genil.core.tasks.Task.terminates_when_unhealthy`), so
+    a per-step level of the learned reward cannot act as an alive bonus;
+    evaluation is always on the standard env. Off: the paper's set-up.
     """
 
     updates: int = bounded(480, ge=1)  # PPO updates per policy
@@ -178,6 +186,7 @@ class PolicyConfig(_UpdateBudget):
     alive_bonus: float = bounded(0.0)
     normalize_observations: bool = False
     scale_true_reward: bool = False
+    fixed_horizon_training: bool = False
     # evaluation horizon in steps (None: the env's own)
     max_episode_steps: int | None = bounded(None, ge=MIN_EVALUATION_STEPS,
                                             why="(a shorter evaluation measures next to nothing)")
@@ -249,6 +258,11 @@ class ExperimentConfig:
                 f"{section}.ppo.backend",
                 "numpy covers MLP policies on state vectors, not Atari's CNN; set it to sb3",
             )
+            require(
+                not (self.section(section).ppo.channels_last and task.domain != "atari"),
+                f"{section}.ppo.channels_last",
+                f"is for Atari's CNN, and {self.task}'s policy is an MLP; leave it false",
+            )
         require(
             not (self.policy.normalize_observations and task.domain == "atari"),
             "policy.normalize_observations",
@@ -291,7 +305,10 @@ def build_config(values: dict[str, Any], method_sections: Mapping[str, type], ov
     return ExperimentConfig(**kwargs, methods=methods)
 
 
-KEY_OMITTED_AT = {"backend": "sb3", "scale_true_reward": False, "termination": "cut"}
+KEY_OMITTED_AT = {
+    "backend": "sb3", "scale_true_reward": False, "termination": "cut", "fixed_horizon_training": False,
+    "channels_last": False,
+}
 """Fields added after cache keys existed, left out of a key at the value every older key meant (so keys stay)."""
 
 

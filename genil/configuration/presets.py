@@ -1,7 +1,8 @@
 """The three preset sizes' values for the core sections (one code path, three sizes; budgets differ by domain).
 
 What sets one MuJoCo task apart from the others is data, one :class:`MujocoTuning` entry per task in
-:data:`MUJOCO_TUNING`; Atari tasks share one table. :func:`core_preset_values` returns a partial config dict
+:data:`MUJOCO_TUNING`, and what sets one Atari game apart is its demonstrators' budget at ``small``, one
+:class:`AtariTuning` entry per game in :data:`ATARI_TUNING`. :func:`core_preset_values` returns a partial config dict
 (fields left out keep the dataclass defaults); the method registry adds each method's own preset values and
 builds the config (:func:`genil.methods.registry.resolve_config`).
 """
@@ -20,7 +21,9 @@ PRESETS: tuple[str, ...] = ("smoke", "small", "paper")
 
 # PPO settings that learn quickly on HalfCheetah/Hopper at CPU budgets (smoke and small presets).
 _FAST_MUJOCO_PPO = dict(n_steps=1024, batch_size=64, n_epochs=10, gamma=0.98, gae_lambda=0.92, log_std_init=-1.0)
-_ATARI_PPO = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01)
+# Atari: the CNN's weights channels-last (the same update within float tolerance, faster on the CPU).
+_ATARI_PPO = dict(n_steps=128, batch_size=256, n_epochs=4, learning_rate=2.5e-4, clip_range=0.1, ent_coef=0.01,
+                  channels_last=True)
 # The small preset's policy stage on MuJoCo: ~102k PPO steps, 1024 per update as 4 envs x 256 with quick settings
 # (under a minute per policy on HalfCheetah), observations normalised for the policy (measured: higher true return
 # for GenIL and the oracle).
@@ -72,6 +75,35 @@ def mujoco_tuning(task: Task) -> MujocoTuning:
     return MUJOCO_TUNING[task.name]
 
 
+@dataclass(frozen=True)
+class AtariTuning:
+    """One Atari game's ``small`` demonstrators: PPO updates and the bad and good demos' checkpoints (every 10th
+    update is a checkpoint; every other one from 0 to ``small_updates`` is unseen). Set by the rule committed
+    before the games' demonstrators (``results/atari_budget/small/RULE_atari_budget.md``) from each game's pilot;
+    ``python -m ablations.atari_budget`` writes the decision, and a test checks these entries equal it."""
+
+    small_updates: int
+    small_bad_checkpoint: int
+    small_good_checkpoint: int
+
+
+ATARI_TUNING: dict[str, AtariTuning] = {
+    "breakout": AtariTuning(small_updates=140, small_bad_checkpoint=10, small_good_checkpoint=50),
+    # beamrider: none. Its pilot does not learn in 300 updates by the rule's first step (smoothed return 638 at
+    # update 0, at most 728), so the rule gives it no small demonstrators.
+}
+"""Atari task name -> its ``small`` demonstrators' budget; a game without an entry has no ``small`` preset."""
+
+
+def atari_tuning(task: Task) -> AtariTuning:
+    if task.name not in ATARI_TUNING:
+        raise ConfigError(f"Atari task {task.name!r} has no small preset: its demonstrators' budget comes from its "
+                          "pilot by the rule in results/atari_budget/small/RULE_atari_budget.md, which gives it none "
+                          "(results/atari_budget/small/decision_atari_budget.md; no ATARI_TUNING entry in "
+                          "genil/configuration/presets.py); use --preset smoke or paper")
+    return ATARI_TUNING[task.name]
+
+
 def _with_backend(policy: Mapping[str, Any], tuning: MujocoTuning) -> dict[str, Any]:
     return {**policy, "ppo": {**policy.get("ppo", {}), "backend": tuning.policy_backend}}
 
@@ -98,12 +130,13 @@ def _smoke(task: Task) -> dict[str, Any]:
             n_demonstrators=2, n_envs=1, updates=12, checkpoint_every=2, bad_checkpoint=4, good_checkpoint=8,
             unseen_checkpoints=(0, 2, 6, 10, 12), episodes_per_checkpoint=1, max_episode_steps=150, normalize=False,
             misordered="warn",
-            ppo=dict(n_steps=64, batch_size=32, n_epochs=2, learning_rate=2.5e-4, ent_coef=0.01),
+            ppo=dict(n_steps=64, batch_size=32, n_epochs=2, learning_rate=2.5e-4, ent_coef=0.01, channels_last=True),
         ),
         snippets=dict(n_pairs=100, min_length=10, max_length=30, progress_constraint=True),
         reward=dict(epochs=1, batch_pairs=8),
         policy=dict(updates=2, n_envs=1, n_models=1, eval_episodes=1, max_episode_steps=150,
-                    ppo=dict(n_steps=64, batch_size=32, n_epochs=1, learning_rate=2.5e-4, ent_coef=0.01)),
+                    ppo=dict(n_steps=64, batch_size=32, n_epochs=1, learning_rate=2.5e-4, ent_coef=0.01,
+                             channels_last=True)),
     )
 
 
@@ -127,12 +160,16 @@ def _small(task: Task) -> dict[str, Any]:
             # One policy per learned reward (seeds give the spread).
             policy=_with_backend(tuning.small_policy, tuning),
         )
+    tuning = atari_tuning(task)
+    updates, bad, good = tuning.small_updates, tuning.small_bad_checkpoint, tuning.small_good_checkpoint
     return dict(
-        # ~100k demonstrator frames-steps (8 envs x 128 x 100 updates; ~7 min of CNN PPO on 2 cores).
+        # The Nature CNN's PPO (8 envs x 128 steps per update) for the game's own budget, ~100 env steps per second
+        # of one core; five demonstrators, each passing the MuJoCo demonstrator rule with 1.3x room.
         demos=dict(
-            n_demonstrators=3, n_envs=8, updates=100, checkpoint_every=10, bad_checkpoint=20, good_checkpoint=70,
-            unseen_checkpoints=(0, 10, 30, 40, 50, 60, 80, 90, 100), episodes_per_checkpoint=1,
-            max_episode_steps=2000, normalize=False, ppo=_ATARI_PPO,
+            n_demonstrators=5, n_envs=8, updates=updates, checkpoint_every=10, bad_checkpoint=bad,
+            good_checkpoint=good, unseen_checkpoints=tuple(c for c in range(0, updates + 1, 10) if c not in (bad, good)),
+            episodes_per_checkpoint=1, max_episode_steps=2000, normalize=False, min_room_above_good=1.3,
+            ppo=_ATARI_PPO,
         ),
         snippets=dict(n_pairs=2000, min_length=50, max_length=100, progress_constraint=True),
         reward=dict(epochs=1, batch_pairs=16),
@@ -160,6 +197,12 @@ def _paper(task: Task) -> dict[str, Any]:
 
 
 _PRESET_BUILDERS = {"smoke": _smoke, "small": _small, "paper": _paper}
+
+
+def defines(name: str, task_name: str) -> bool:
+    """Whether preset ``name`` exists on the task: every one does, but ``small`` on an Atari game whose pilot the
+    budget rule gave no demonstrators (no :data:`ATARI_TUNING` entry)."""
+    return not (name == "small" and get_task(task_name).domain == "atari" and task_name not in ATARI_TUNING)
 
 
 def core_preset_values(name: str, task_name: str) -> dict[str, Any]:

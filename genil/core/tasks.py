@@ -105,6 +105,11 @@ class Task:
             mask[ATARI_SCREEN - self.mask_bottom_rows :] = 0.0
         return mask
 
+    def policy_needs_gpu(self, preset: str) -> bool:
+        """Whether this task's policy stage needs a GPU at ``preset``: Atari's CNN PPO above ``smoke`` (at ~120 env
+        steps per second on one core, one small-preset policy is hours and a paper one days)."""
+        return self.domain == "atari" and preset != "smoke"
+
     def make_env(self, *, training: bool = False, max_episode_steps: int | None = None, terminate: bool = True) -> gym.Env:
         """One unstacked env (Atari frames are (84, 84, 1)); stacking is done by the VecEnv.
 

@@ -147,9 +147,11 @@ def train_policy(
     a ``VecNormalize`` (observations only) *outside* the learned-reward
     wrapper, so the reward net still gets raw states. On the true reward with
     ``config.scale_true_reward`` the same ``VecNormalize`` also scales the
-    reward PPO sees (its ``Monitor`` below still records true returns).
+    reward PPO sees (its ``Monitor`` below still records true returns). With
+    ``config.fixed_horizon_training`` a fall does not end a training episode.
     """
-    venv = task.make_vec_env(config.n_envs, seed, max_episode_steps=config.max_episode_steps)
+    venv = task.make_vec_env(config.n_envs, seed, max_episode_steps=config.max_episode_steps,
+                             terminate=not config.fixed_horizon_training)
     callbacks = [progress_callback(f"PPO {task.name}", config.updates, log, steps_per_update=config.steps_per_update)]
     learned_env = None
     if reward_fn is not None:

@@ -31,8 +31,9 @@ def ppo_device(ppo: PPOConfig) -> str:
 
 
 def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
-    """A PPO of ``ppo.backend`` on ``venv`` with the task's policy kind, on :func:`ppo_device`."""
-    return ppo_class(ppo)(
+    """A PPO of ``ppo.backend`` on ``venv`` with the task's policy kind, on :func:`ppo_device`; its CNN's
+    weights channels-last with ``ppo.channels_last`` (the optimiser keeps the same parameter objects)."""
+    model = ppo_class(ppo)(
         "CnnPolicy" if task.domain == "atari" else "MlpPolicy",
         venv,
         n_steps=ppo.n_steps,
@@ -48,6 +49,11 @@ def make_ppo(task: Task, venv, ppo: PPOConfig, seed: int):
         device=ppo_device(ppo),
         verbose=0,
     )
+    if ppo.channels_last:
+        import torch
+
+        model.policy.to(memory_format=torch.channels_last)
+    return model
 
 
 def progress_callback(what: str, total_updates: int, log: Log, steps_per_update: int | None = None):

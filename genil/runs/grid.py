@@ -62,9 +62,8 @@ class GridOptions:
 
 
 def needs_gpu(spec: RunSpec) -> bool:
-    """Whether ``spec``'s policy stage needs a GPU: Atari's CNN PPO above the smoke preset (at ~120 env steps per
-    second on one core, one small-preset policy is hours and a paper one days)."""
-    return get_task(spec.task).domain == "atari" and spec.preset != "smoke"
+    """Whether ``spec``'s policy stage needs a GPU (:meth:`genil.core.tasks.Task.policy_needs_gpu`)."""
+    return get_task(spec.task).policy_needs_gpu(spec.preset)
 
 
 def gpu_notice(specs: Sequence[RunSpec], options: GridOptions, device: str) -> str | None:
