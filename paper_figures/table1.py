@@ -15,8 +15,9 @@ published numbers follow in a separate, labelled table
 (:mod:`paper_figures.literature`), never in a measured column.
 
 The rows may come from several results folders (e.g. the MuJoCo runs from one, the Atari runs from another),
-each task from one of them. A task with runs but no policy rows whose policy stage needs a GPU at the preset
-(Atari above ``smoke``) shows "needs a GPU" in its cells, not an empty row.
+each task from one of them. Every task of the paper's Table 1 has a row: one without policy values says why in
+its cells (:func:`marks`): its policy stage needs a GPU at the preset (Atari above ``smoke``, extrapolation rows
+only), the preset has no demonstrators for it, or it was not run.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from genil.core.tasks import get_task
+from genil.configuration.presets import defines
+from genil.core.tasks import PAPER_TASKS, get_task
 from genil.estimators.paired import demonstrator_means, nesting
 from genil.infra.errors import DataError
 from genil.infra.results import load_runs, table_path
@@ -51,6 +53,8 @@ from paper_figures.style import method_label, task_label
 
 METRIC = "return_mean"
 NEEDS_GPU = "needs a GPU"
+NO_DEMONSTRATORS = "no demonstrators"
+NOT_RUN = "not run"
 Cells = dict[str, dict[str, tuple[float, float, int | None]]]
 """``cells[task][method] == (mean, std, n)``; ``n`` is None for literature values."""
 
@@ -111,15 +115,33 @@ def number(value: float, decimals: int | None = None) -> str:
     return f"{value:.{places}f}"
 
 
+def marks(runs: pd.DataFrame, preset: str, tasks: Sequence[str]) -> dict[str, str]:
+    """``task -> why it has no policy values`` for each of ``tasks`` without ``return_mean`` rows in ``runs``:
+    :data:`NEEDS_GPU` (its runs stopped at the extrapolation stage where the policy stage needs a GPU),
+    :data:`NO_DEMONSTRATORS` (the preset defines none for it) or :data:`NOT_RUN`; tasks with policy rows are left
+    out, and so is a task with runs but no policy rows that needs no GPU (its policy stage was not asked for)."""
+    with_runs, with_policy = set(runs["task"]), set(runs.loc[runs["metric"] == METRIC, "task"])
+    out = {}
+    for task in tasks:
+        if task in with_policy:
+            continue
+        if task in with_runs:
+            if get_task(task).policy_needs_gpu(preset):
+                out[task] = NEEDS_GPU
+        else:
+            out[task] = NOT_RUN if defines(preset, task) else NO_DEMONSTRATORS
+    return out
+
+
 def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool, bold: bool = True,
-               gpu_tasks: Sequence[str] = ()) -> list[tuple[str, bool]]:
+               marked: dict[str, str] | None = None) -> list[tuple[str, bool]]:
     """(text, bold) per column of one task row: Avg, Std[, n] per method; bold marks the best Avg (if ``bold``).
 
     Literature cells (``n is None``) keep the paper's one decimal; measured ones get adaptive decimals. A task of
-    ``gpu_tasks`` reads :data:`NEEDS_GPU` in every Avg.
+    ``marked`` reads its mark in every Avg.
     """
-    if task in gpu_tasks:
-        return [cell for _ in methods for cell in [(NEEDS_GPU, False)] + [(MISSING, False)] * (2 if with_n else 1)]
+    if marked and task in marked:
+        return [cell for _ in methods for cell in [(marked[task], False)] + [(MISSING, False)] * (2 if with_n else 1)]
     row = cells.get(task, {})
     means = [row[m][0] for m in methods if m in row]
     best = max(means) if means and bold else np.nan
@@ -134,16 +156,16 @@ def _row_cells(cells: Cells, task: str, methods: Sequence[str], with_n: bool, bo
 
 
 def markdown(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, bold: bool = True,
-             gpu_tasks: Sequence[str] = ()) -> str:
+             marked: dict[str, str] | None = None) -> str:
     header = ["Task"] + [f"{method_label(m)} {c}" for m in methods for c in (("Avg", "Std", "n") if with_n else ("Avg", "Std"))]
     rows = [[task_label(t)] + [f"**{text}**" if best else text
-                               for text, best in _row_cells(cells, t, methods, with_n, bold, gpu_tasks)]
+                               for text, best in _row_cells(cells, t, methods, with_n, bold, marked)]
             for t in tasks]
     return markdown_table(header, rows)
 
 
 def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bool, comment: str,
-          gpu_tasks: Sequence[str] = ()) -> str:
+          marked: dict[str, str] | None = None) -> str:
     """A booktabs ``tabular`` (no float, so it can be ``\\input`` into any table); a midrule between domains."""
     width = 3 if with_n else 2
     columns = "@{}l" + "r" * (width * len(methods)) + "@{}"
@@ -156,7 +178,7 @@ def latex(cells: Cells, tasks: Sequence[str], methods: Sequence[str], with_n: bo
         if i and get_task(task).domain != get_task(tasks[i - 1]).domain:
             lines.append(r"\midrule")
         body = [rf"\textbf{{{text}}}" if bold else text
-                for text, bold in _row_cells(cells, task, methods, with_n, gpu_tasks=gpu_tasks)]
+                for text, bold in _row_cells(cells, task, methods, with_n, marked=marked)]
         lines.append(f"{task_label(task)} & {' & '.join(body)} \\\\".replace(MISSING, "--"))
     lines += [r"\bottomrule", r"\end{tabular}", ""]
     return "\n".join(lines)
@@ -221,25 +243,29 @@ def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, ta
     results_dirs = [results_dirs] if isinstance(results_dirs, (str, Path)) else list(results_dirs)
     runs = select(combined_runs(results_dirs, preset), what=f"results of preset {preset!r}", tasks=tasks)
     policy = runs[runs["metric"] == METRIC]
-    gpu_tasks = [t for t in order_tasks(runs["task"])
-                 if t not in set(policy["task"]) and get_task(t).policy_needs_gpu(preset)]
-    if policy.empty and not gpu_tasks:
+    marked = marks(runs, preset, list(tasks) if tasks else order_tasks({*runs["task"], *PAPER_TASKS}))
+    if policy.empty and NEEDS_GPU not in marked.values():
         raise DataError(f"no {METRIC!r} rows for preset {preset!r} in {', '.join(map(str, results_dirs))}; policy "
                         "metrics need `--stage policy` or `--stage all`")
-    task_list = order_tasks([*set(policy["task"]), *gpu_tasks])
+    task_list = order_tasks([*set(policy["task"]), *marked])
     shown = select(runs[runs["task"].isin(task_list)], what=f"results of preset {preset!r}", methods=methods)
     method_list = order_methods(set(shown["method"]) - set(CALIBRATION))
     rows = policy[policy["method"].isin(shown["method"])]
+    measured = [t for t in task_list if t not in marked]
     cells = measured_cells(rows)
     missing = missing_values(rows)
     for line in missing:
         print(f"table1: {line}", file=sys.stderr)
     all_cells = measured_cells(runs[runs["metric"] == METRIC])
-    counted = pd.concat([rows, shown[shown["task"].isin(gpu_tasks)]])
+    counted = pd.concat([rows, shown[shown["task"].isin(list(marked))]])
     source = "; ".join(f"`{table_path(d, preset)}`" for d in results_dirs) + f" ({provenance(counted)})"
-    gpu_note = ([f"{', '.join(task_label(t) for t in gpu_tasks)}: at preset `{preset}` the policy stage (CNN PPO) "
-                 f"{NEEDS_GPU}, so only the extrapolation stage ran here (Figure 3, the leaderboard).", ""]
-                if gpu_tasks else [])
+    notes = {NEEDS_GPU: f"at preset `{preset}` the policy stage (CNN PPO) needs a GPU, so only the extrapolation "
+                        "stage ran here (Figure 3, the leaderboard)",
+             NO_DEMONSTRATORS: f"preset `{preset}` has no demonstrators for it (`python -m genil config --preset "
+                               f"{preset} --task T` says why)",
+             NOT_RUN: "no runs in these results"}
+    mark_notes = [f"{', '.join(task_label(t) for t in marked if marked[t] == mark)}: {mark}: {why}."
+                  for mark, why in notes.items() if mark in marked.values()]
     lit_methods = order_methods(m for row in literature.TABLE1.values() for m in row)
     lit_tasks = order_tasks(literature.TABLE1)
     text = "\n".join([
@@ -251,18 +277,18 @@ def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, ta
         f"Measured from {source}. Regenerate with `python -m paper_figures table1 --preset {preset}"
         f"{_location_flags(results_dirs, preset, out_dir)}`.",
         "",
-        markdown(cells, task_list, method_list, with_n=True, gpu_tasks=gpu_tasks),
-        *gpu_note,
+        markdown(cells, task_list, method_list, with_n=True, marked=marked),
+        *([" ".join(mark_notes), ""] if mark_notes else []),
         *([f"Not counted in n (no finite value): {'; '.join(missing)}.", ""] if missing else []),
         "## Units per cell",
         "",
-        nesting_block(rows, [t for t in task_list if t not in gpu_tasks], method_list),
+        nesting_block(rows, measured, method_list),
         "## Calibration (not ranked)",
         "",
-        calibration_block(all_cells, task_list),
+        calibration_block(all_cells, measured),
         "## Normalised scores",
         "",
-        normalised_block(runs, [t for t in task_list if t not in gpu_tasks], method_list),
+        normalised_block(runs, measured, method_list),
         "## Published numbers (literature values, not measured here)",
         "",
         f"{literature.SOURCE}.",
@@ -274,7 +300,7 @@ def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, ta
         write_text(out_dir / f"table1_{preset}.md", text),
         write_text(out_dir / f"table1_{preset}.tex",
                    latex(cells, task_list, method_list, True, f"Table 1, measured, preset {preset}; {source}",
-                         gpu_tasks)),
+                         marked)),
         write_text(out_dir / "table1_literature.tex",
                    latex(literature_cells(), lit_tasks, lit_methods, False, f"LITERATURE VALUES, not measured: {literature.SOURCE}")),
     ]

@@ -77,7 +77,8 @@ def test_table1_markdown(figures, markdown_tables) -> None:
     assert "No calibration rows in this table" in text
     assert normalised[0][:3] == ["Task", "GenIL score", "GenIL calibrated"] and normalised[1][2] == "—"
     assert measured[0] == ["Task"] + [f"{m} {c}" for m in ("GenIL", "T-REX", "D-REX", "BC") for c in ("Avg", "Std", "n")]
-    assert [r[0] for r in measured[1:]] == ["HalfCheetah"]
+    assert [r[0] for r in measured[1:]] == ["HalfCheetah", "Hopper", "Breakout", "Beamrider", "Spaceinvaders"]
+    assert all(r[1::3] == ["not run"] * 4 for r in measured[2:]), "the paper's other tasks: marked, not empty"
     row = measured[1]
     assert [row[3], row[6], row[9], row[12]] == ["2", "2", "2", "2"]  # n = demonstrators (seeds 0, 1 on 0, 1)
     assert nesting[1][1:4] == ["2 × 1", "—", "2.0"]  # one seed per demonstrator: no ICC, effective n 2
@@ -86,7 +87,7 @@ def test_table1_markdown(figures, markdown_tables) -> None:
     best = max(float(a.strip("*")) for a in averages)
     assert all(a.startswith("**") == (float(a.strip("*")) == best) for a in averages)
     # Literature values stay in their own, labelled table.
-    assert text.index("literature values, not measured here") < text.index("| Hopper")
+    assert text.index("literature values, not measured here") < text.rindex("| Hopper")
     assert published[1] == ["HalfCheetah", "**1765.9**", "383.7", "1397.3", "408.7", "378.4", "542.1", "-364.3", "2.0"]
     assert "1765.9" not in "".join("".join(r) for r in measured)
 
@@ -103,7 +104,7 @@ def test_table1_latex_is_well_formed(figures) -> None:
 
 def test_table1_on_several_tasks(synthetic_results, tmp_path, markdown_tables) -> None:
     assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), "--out", str(tmp_path),
-                 "--methods", "genil", "bc"]) == 0
+                 "--methods", "genil", "bc", "--tasks", "halfcheetah", "breakout"]) == 0
     measured = markdown_tables((tmp_path / "table1_small.md").read_text())[0]
     assert len(measured[0]) == 7 and [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout"]
     assert all(r[1].startswith("**") and not r[4].startswith("**") for r in measured[1:])
@@ -308,13 +309,13 @@ def test_table1_joins_results_folders_and_marks_a_policy_stage_that_needs_a_gpu(
     atari = _extrapolation_only(tmp_path / "atari", "beamrider")
     out = tmp_path / "out"
     assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(atari),
-                 "--out", str(out)]) == 0
+                 "--out", str(out), "--tasks", "halfcheetah", "breakout", "beamrider"]) == 0
     text = (out / "table1_small.md").read_text()
     measured = markdown_tables(text)[0]
     assert [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout", "Beamrider"]
     beamrider = measured[-1]
     assert beamrider[1::3] == ["needs a GPU"] * (len(beamrider) // 3) and set(beamrider[2::3]) == {"—"}
-    assert "Beamrider: at preset `small` the policy stage (CNN PPO) needs a GPU" in text
+    assert "Beamrider: needs a GPU: at preset `small` the policy stage (CNN PPO) needs a GPU" in text
     assert f"--results-dir {synthetic_results} {atari}" in text
     assert "needs a GPU" in (out / "table1_small.tex").read_text()
     capsys.readouterr()
@@ -323,9 +324,22 @@ def test_table1_joins_results_folders_and_marks_a_policy_stage_that_needs_a_gpu(
     assert "task 'breakout' has runs in both" in capsys.readouterr().err
 
 
-def test_a_mujoco_task_without_policy_rows_is_left_out_of_table1(synthetic_results, tmp_path, markdown_tables) -> None:
-    hopper = _extrapolation_only(tmp_path / "hopper", "hopper")
+def test_every_task_of_the_paper_has_a_row_that_says_why_it_has_no_numbers(synthetic_results, tmp_path,
+                                                                          markdown_tables) -> None:
+    hopper = _extrapolation_only(tmp_path / "hopper", "hopper")  # extrapolation only, its policy stage not asked for
     assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(hopper),
                  "--out", str(tmp_path / "out")]) == 0
-    measured = markdown_tables((tmp_path / "out" / "table1_small.md").read_text())[0]
-    assert [r[0] for r in measured[1:]] == ["HalfCheetah", "Breakout"]
+    text = (tmp_path / "out" / "table1_small.md").read_text()
+    rows = {r[0]: r for r in markdown_tables(text)[0][1:]}
+    assert "Hopper" not in rows and {"HalfCheetah", "Breakout", "Beamrider", "Spaceinvaders"} <= set(rows)
+    assert rows["Beamrider"][1] == "no demonstrators", "the Atari budget rule gave BeamRider none at small"
+    assert "Beamrider" in text.split("no demonstrators: preset `small` has no demonstrators")[0].splitlines()[-1]
+
+
+def test_the_marks_say_why_a_task_has_no_policy_values() -> None:
+    from paper_figures.table1 import NEEDS_GPU, NO_DEMONSTRATORS, NOT_RUN, marks
+
+    runs = pd.DataFrame({"task": ["breakout", "hopper", "halfcheetah"], "metric": ["spearman", "spearman", "return_mean"]})
+    tasks = ["halfcheetah", "hopper", "breakout", "beamrider", "walker2d"]
+    assert marks(runs, "small", tasks) == {"breakout": NEEDS_GPU, "beamrider": NO_DEMONSTRATORS, "walker2d": NOT_RUN}
+    assert marks(runs, "smoke", tasks) == {"beamrider": NOT_RUN, "walker2d": NOT_RUN}, "smoke runs Atari policies"

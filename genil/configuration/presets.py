@@ -89,6 +89,7 @@ class AtariTuning:
 
 ATARI_TUNING: dict[str, AtariTuning] = {
     "breakout": AtariTuning(small_updates=140, small_bad_checkpoint=10, small_good_checkpoint=50),
+    "spaceinvaders": AtariTuning(small_updates=140, small_bad_checkpoint=10, small_good_checkpoint=50),
     # beamrider: none. Its pilot does not learn in 300 updates by the rule's first step (smoothed return 638 at
     # update 0, at most 728), so the rule gives it no small demonstrators.
 }

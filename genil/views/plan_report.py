@@ -43,7 +43,8 @@ def _complete_tasks(rows: pd.DataFrame, plan: AnalysisPlan, methods: tuple[str, 
 
 def _arms(plan: AnalysisPlan, comparison: Comparison, metric: str, results_dir: Path) -> tuple[pd.DataFrame, list[str]]:
     """The rows of ``metric`` of the plan's method and of the comparison's arm (good demo: one per run of the
-    method, at the good demo's value on its demonstrator); notes on what was left out."""
+    method, at the good demo's value on its demonstrator), on :data:`CALIBRATED` still the uncalibrated
+    returns; notes on what was left out."""
     against = plan.method if comparison.against == GOOD_DEMO else comparison.against
     # A planned task where an arm has no rows yet is left out like an incomplete one.
     chosen, common, notes = comparison_rows(results_dir, plan.preset, plan.method, against,
@@ -54,9 +55,6 @@ def _arms(plan: AnalysisPlan, comparison: Comparison, metric: str, results_dir: 
               for task in plan.tasks if task not in common]
     if comparison.against == GOOD_DEMO:
         chosen = pd.concat([chosen, _good_demo_rows(chosen, metric, results_dir, plan.preset)], ignore_index=True)
-    if metric == CALIBRATED:
-        chosen = calibrate(chosen, task_scales(results_dir, plan.preset,
-                                               {t: plan.demonstrators_of(t) for t in common}))
     return chosen, notes
 
 
@@ -86,6 +84,9 @@ def _plan_rows(plan: AnalysisPlan, results_dir: Path) -> tuple[pd.DataFrame, lis
             try:
                 chosen, extra = _arms(plan, comparison, metric, results_dir)
                 chosen, incomplete = _complete_tasks(chosen, plan, (plan.method, other))
+                if metric == CALIBRATED:  # on the complete tasks only: an interim task may lack its calibration
+                    chosen = calibrate(chosen, task_scales(results_dir, plan.preset, {
+                        t: plan.demonstrators_of(t) for t in dict.fromkeys(chosen["task"])}))
             except DataError as error:
                 raise DataError(f"plan {plan.path} ({other} / {metric}): {error} (the plan file says how)") from None
             result = compare_paired(unit_means(chosen), a=plan.method, b=other, alpha=plan.alpha,
