@@ -92,3 +92,18 @@ def test_a_scale_needs_both_calibration_methods_and_an_oracle_above_random(tmp_p
     low, _, _ = _results(tmp_path / "low", oracle_shift=-1e6)
     with pytest.raises(DataError, match="is not above the random reward's"):
         task_scales(low, "small", {"hopper": range(DEMONSTRATORS)})
+
+
+def test_an_interim_task_without_its_calibration_rows_is_left_out_of_the_plan_not_an_error(tmp_path):
+    """Hopper has GenIL on one demonstrator and nothing else yet: the plan reports HalfCheetah and names Hopper."""
+    results, rows, _ = _results(tmp_path)
+    interim = rows[(rows["task"] == "halfcheetah") | ((rows["method"] == "genil") & (rows["demonstrator"] == 0))]
+    path = table_path(results, "small")
+    path.unlink()
+    path.with_suffix(".csv").unlink()
+    upsert(path, interim.reset_index(drop=True), RUN_KEY, RUN_COLUMNS)
+    text = write_plan_report(load_plan(tmp_path / "plan.toml"), results)
+    frame = pd.read_csv(results / "small" / "analysis_scaled.csv")
+    assert set(frame["task"]) == {"halfcheetah"} and "calibrated_score" in set(frame["metric"])
+    assert "good_demo / calibrated_score: hopper left out until its cells are complete: 1 of its 6" in text
+    assert "trex / calibrated_score: hopper left out until its cells are complete" in text
