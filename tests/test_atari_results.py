@@ -1,0 +1,38 @@
+"""The committed Atari run (``results/atari/small/``): its demonstrators are the preset's, and each one that counts
+by the demonstrator rule is archived beside its rows."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from genil.core.data import DemoSet
+from genil.core.tasks import get_task
+from genil.demos import demonstrator_table
+from genil.demos.archive import archive_dir
+from genil.demos.training import demos_key
+from genil.methods.registry import preset
+from genil.views.analysis_plan import load_plan
+
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "atari"
+PRESET = "small"
+
+
+def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archived():
+    plan = load_plan(RESULTS / PRESET / "analysis.toml")
+    table = demonstrator_table.load(RESULTS, PRESET)
+    assert set(table["task"]) <= set(plan.tasks), "only the planned games are trained"
+    archived = {(p.parent.name, p.stem): p for p in archive_dir(RESULTS, PRESET).glob("*/*.npz")}
+    summary = demonstrator_table.summary(table)
+    for row in summary.to_dict("records"):
+        task, demonstrator, key = row["task"], int(row["demonstrator"]), row["demos_key"]
+        config = preset(PRESET, task)
+        assert key == demos_key(get_task(task), config.demos, demonstrator), "trained at the preset's budget"
+        assert 1 <= demonstrator <= 10, "the rule tries seeds 1-10 (0 is the game's pilot)"
+        if not (row["ordered"] and row["room_ok"]):
+            continue
+        assert (task, key) in archived, f"{task} demonstrator {demonstrator} counts, so it is archived"
+        rows = table[(table["task"] == task) & (table["demos_key"] == key)]
+        now = demonstrator_table.demonstrator_rows(PRESET, DemoSet.load(archived[(task, key)]), config.demos,
+                                                   demonstrator, key, "")
+        merged = rows.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
+        assert len(merged) == len(rows) == len(now) and (merged["true_return"] == merged["true_return_archived"]).all()
