@@ -131,7 +131,10 @@ def _archived_set(whole: Path, path: Path, task: str, recorded: pd.DataFrame) ->
                         "move it out of the archive")
     try:
         demo_set = DemoSet.load(whole, remedy="take the archived set from version control")
-    except DataError as error:  # name the archived set, not the file its parts were joined into
+    except DataError as error:
+        if whole == path:
+            raise
+        # name the archived set, not the file its parts were joined into
         raise DataError(str(error).replace(str(whole), f"{path} (joined from its parts)")) from None
     spec = get_task(task)
     demo_set.check_task(spec.name, spec.observation_shape, str(path))
