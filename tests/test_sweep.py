@@ -23,7 +23,7 @@ from optuna.trial import FixedTrial, TrialState
 
 from ablations import sweep
 from genil.core.genetic import GeneticSelectionError
-from genil.infra.errors import ConfigError, DataError
+from genil.infra.errors import ConfigError, DataError, GenilError
 from genil.infra.progress import make_log
 from genil.infra.results import PARAMETERS_FILE, read_parameters, with_parameters
 from genil.infra.studies import HEARTBEAT_ATTR
@@ -196,6 +196,28 @@ def test_nan_and_rejected_configurations_become_pruned_trials():
     assert "GeneticSelectionError" in reasons or "nan" in reasons
 
 
+def test_listed_demonstrators_are_used_in_turn_by_trial_and_heldout_seeds_and_stored_with_the_study():
+    used = []
+
+    def evaluate(spec):
+        used.append((spec.seed, spec.demonstrator))
+        return _fake_score(spec) if spec.overrides else 0.0  # the held-out check also runs the preset default
+
+    ctx = _fake_context(evaluate, demonstrators=(7, 3))
+    storage = optuna.storages.InMemoryStorage()
+    study = sweep.open_sweep_study(storage, "listed", ctx, "none")
+    sweep.run_worker(study, ctx, 2, make_log(quiet=True), heartbeat=5.0)
+    assert used[:3] == [(0, 7), (1, 3), (2, 7)]
+    used.clear()
+    sweep.heldout_check(study, ctx, 2, make_log(quiet=True))
+    assert sorted(set(used)) == [(1000, 7), (1001, 3)]
+    assert sweep.context_from_study(study, _fake_context(evaluate)).demonstrators == (7, 3)
+    with pytest.raises(GenilError, match=r"demonstrators: study has \[7, 3\], this command has None"):  # the same study name with the preset's demonstrators
+        sweep.open_sweep_study(storage, "listed", _fake_context(evaluate), "none")
+    default = _fake_context(evaluate)  # without the option: the preset's s mod n, and no new identity key
+    assert default.spec(3, (), "default").demonstrator is None and "demonstrators" not in default.study_identity()
+
+
 def test_a_broken_run_fails_loudly_and_leaves_no_running_trial():
     def evaluate(spec):
         raise DataError("demo file truncated")
@@ -363,6 +385,7 @@ def test_bad_input_is_one_error_line_and_exit_2(tmp_path, capsys):
         (["--params", "bogus"], "unknown sweep parameter 'bogus'"),
         (["--task", "pong"], "unknown task 'pong'"),
         (["--trials", "0"], "--trials must be >= 1"),
+        (["--demonstrators", "1", "1"], "--demonstrators must be distinct seeds >= 0"),
         (["--storage", "journal:/proc/no/such/dir/log"], "cannot open Optuna storage"),
     ]
     for extra, message in cases:

@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--heldout-seeds", type=int, default=None,
                         help=f"fresh seeds {HELDOUT_SEED_BASE}.. for the best configuration's held-out check "
                              f"(default: {DEFAULT_HELDOUT_SEEDS}, or the study's stored check in `summary`; 0: skip)")
+    parser.add_argument("--demonstrators", type=int, nargs="+", default=None, metavar="SEED",
+                        help="demonstrator seeds the trials learn from: seed s uses the (s mod N)-th listed "
+                             "(default: demonstrator s mod the preset's n_demonstrators)")
     parser.add_argument("--params", nargs="+", default=None, metavar="NAME",
                         help=f"parameters to search (default: {' '.join(DEFAULT_PARAMS)})")
     parser.add_argument("--space", action="extend", nargs="+", default=[], metavar="NAME=LOW:HIGH",
@@ -144,6 +147,8 @@ def _validate(args: argparse.Namespace) -> None:
     if args.startup_trials < 0:
         raise ConfigError(f"--startup-trials must be >= 0, got {args.startup_trials}")
     check_heartbeat(args.heartbeat)
+    if args.demonstrators is not None and (min(args.demonstrators) < 0 or len(set(args.demonstrators)) != len(args.demonstrators)):
+        raise ConfigError(f"--demonstrators must be distinct seeds >= 0, got {args.demonstrators}")
     if len(set(args.task)) != len(args.task):
         raise ConfigError(f"--task lists a task twice: {args.task}")
 
@@ -154,7 +159,7 @@ def _prepare_demos(ctx: SweepContext, cache_dir: Path, log: Log, heldout: int) -
 
     config = RunSpec(ctx.task, METHOD, 0, ctx.preset, ctx.base_overrides).config()
     seeds = [*ctx.seeds, *heldout_seeds(heldout)]
-    for demonstrator in sorted({s % config.demos.n_demonstrators for s in seeds}):
+    for demonstrator in sorted({ctx.spec(s, ctx.base_overrides, "default").resolved(config).demonstrator for s in seeds}):
         load_or_create_demos(config, cache_dir, log, demonstrator)
 
 
@@ -207,7 +212,7 @@ def _sweep(args: argparse.Namespace, mode: str, space: dict[str, Param], log: Lo
     summaries, frames = [], []
     for task in args.task:
         ctx = SweepContext(task, args.objective, args.preset, seeds, space, evaluate, tuple(args.overrides),
-                           args.sampler_seed, args.startup_trials)
+                           args.sampler_seed, args.startup_trials, tuple(args.demonstrators or ()))
         RunSpec(task, METHOD, 0, args.preset, ctx.base_overrides).config()  # bad --set fails before any work
         name = study_name_for(args.study_name, task, args.objective, args.preset, len(args.task))
         study = open_sweep_study(storage, name, ctx, args.pruner, create=(mode == "run"))

@@ -10,7 +10,7 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from ablations.sweep.objective import METHOD, Evaluator, SweepContext
+from ablations.sweep.objective import Evaluator, SweepContext
 from ablations.sweep.space import variant_name
 from genil.infra.errors import ConfigError
 from genil.infra.progress import Log
@@ -58,8 +58,8 @@ def heldout_check(study: optuna.Study, ctx: SweepContext, n_seeds: int | None, l
     result: dict[str, Any] = {"trial": best.number, "seeds": seeds, "tuned_value": best.value,
                               "params": best.params, "overrides": best.user_attrs.get("overrides", [])}
     for label, overrides in (("best", tuple(result["overrides"])), ("default", tuple(ctx.base_overrides))):
-        values = [_safe_evaluate(ctx.evaluate, RunSpec(ctx.task, METHOD, seed, ctx.preset, overrides,
-                                                       variant_name(overrides)), log) for seed in seeds]
+        values = [_safe_evaluate(ctx.evaluate, ctx.spec(seed, overrides, variant_name(overrides)), log)
+                  for seed in seeds]
         finite = [v for v in values if v is not None]
         result[f"{label}_values"] = values
         result[f"{label}_mean"] = float(np.mean(finite)) if finite else None

@@ -66,12 +66,21 @@ class SweepContext:
     base_overrides: tuple[str, ...] = ()
     sampler_seed: int = 0
     startup_trials: int = 10
+    demonstrators: tuple[int, ...] = ()  # seed s learns from demonstrators[s mod len]; () = the preset's s mod n
+
+    def spec(self, seed: int, overrides: tuple[str, ...], variant: str) -> RunSpec:
+        """The run of one trial (or held-out) seed under ``overrides``."""
+        demonstrator = self.demonstrators[seed % len(self.demonstrators)] if self.demonstrators else None
+        return RunSpec(self.task, METHOD, seed, self.preset, overrides, variant, demonstrator)
 
     def study_identity(self) -> dict[str, Any]:
         """What a study is about; a loaded study must agree or the worker refuses to add to it."""
-        return {"task": self.task, "objective": self.objective, "preset": self.preset, "method": METHOD,
-                "seeds": list(self.seeds), "space": space_to_dict(self.space),
-                "base_overrides": list(self.base_overrides)}
+        identity = {"task": self.task, "objective": self.objective, "preset": self.preset, "method": METHOD,
+                    "seeds": list(self.seeds), "space": space_to_dict(self.space),
+                    "base_overrides": list(self.base_overrides)}
+        if self.demonstrators:  # absent at the default, so the studies made before this field load unchanged
+            identity["demonstrators"] = list(self.demonstrators)
+        return identity
 
 
 class _Prune(Exception):
@@ -96,7 +105,7 @@ def evaluate_trial(trial: optuna.Trial, ctx: SweepContext) -> float:
     trial.set_user_attr("seeds", list(ctx.seeds))
     values: list[float] = []
     for step, seed in enumerate(ctx.seeds):
-        spec = RunSpec(ctx.task, METHOD, seed, ctx.preset, overrides, variant)
+        spec = ctx.spec(seed, overrides, variant)
         try:
             value = ctx.evaluate(spec)
         except ConfigError as error:  # includes GeneticSelectionError: this configuration cannot run

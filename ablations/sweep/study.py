@@ -66,10 +66,11 @@ def make_pruner(kind: str) -> optuna.pruners.BasePruner:
 
 
 def context_from_study(study: optuna.Study, ctx: SweepContext) -> SweepContext:
-    """``ctx`` with the seeds, space and base overrides the study was created with (for ``summary``)."""
+    """``ctx`` with the seeds, space, base overrides and demonstrators the study was created with (for ``summary``)."""
     stored = study.user_attrs[STUDY_ATTR]
     return SweepContext(ctx.task, ctx.objective, ctx.preset, tuple(stored["seeds"]), space_from_dict(stored["space"]),
-                        ctx.evaluate, tuple(stored["base_overrides"]), ctx.sampler_seed, ctx.startup_trials)
+                        ctx.evaluate, tuple(stored["base_overrides"]), ctx.sampler_seed, ctx.startup_trials,
+                        tuple(stored.get("demonstrators", ())))
 
 
 def open_sweep_study(storage, name: str, ctx: SweepContext, pruner: str = "median", *, create: bool = True) -> optuna.Study:
@@ -100,7 +101,8 @@ def open_sweep_study(storage, name: str, ctx: SweepContext, pruner: str = "media
     if stored is None:
         study.set_user_attr(STUDY_ATTR, identity)
     elif stored != identity:
-        diff = {k: (stored.get(k), identity.get(k)) for k in identity if stored.get(k) != identity.get(k)}
+        keys = [*identity, *(k for k in stored if k not in identity)]
+        diff = {k: (stored.get(k), identity.get(k)) for k in keys if stored.get(k) != identity.get(k)}
         raise GenilError(
             f"study {name!r} was created with a different setup: "
             + "; ".join(f"{k}: study has {a!r}, this command has {b!r}" for k, (a, b) in diff.items())
