@@ -343,3 +343,23 @@ def test_the_marks_say_why_a_task_has_no_policy_values() -> None:
     tasks = ["halfcheetah", "hopper", "breakout", "beamrider", "walker2d"]
     assert marks(runs, "small", tasks) == {"breakout": NEEDS_GPU, "beamrider": NO_DEMONSTRATORS, "walker2d": NOT_RUN}
     assert marks(runs, "smoke", tasks) == {"beamrider": NOT_RUN, "walker2d": NOT_RUN}, "smoke runs Atari policies"
+
+
+def test_figures_from_several_folders_draw_each_listed_task_from_the_folders_that_hold_it(tmp_path, capsys) -> None:
+    from genil.demos import demonstrator_table
+
+    for folder, task in (("mujoco", "halfcheetah"), ("atari", "breakout")):
+        rows = [{"preset": "small", "task": task, "demonstrator": 1, "demos_key": "k", "role": role,
+                 "checkpoint": checkpoint, "episode": 0, "fraction": checkpoint / 40, "length": 100,
+                 "true_return": float(checkpoint), "min_room_above_good": 1.3, "code_version": "synthetic"}
+                for role, checkpoint in (("bad", 10), ("good", 20), ("unseen", 30), ("unseen", 40))]
+        demonstrator_table.record(tmp_path / folder, "small", pd.DataFrame(rows))
+    out = tmp_path / "figures"
+    folders = [str(tmp_path / "mujoco"), str(tmp_path / "atari")]
+    assert main(["demonstrators", "--preset", "small", "--results-dir", *folders, "--out", str(out),
+                 "--tasks", "breakout", "halfcheetah"]) == 0
+    assert {p.name for p in out.glob("*.png")} == {"demonstrators_breakout.png", "demonstrators_halfcheetah.png"}
+    capsys.readouterr()
+    assert main(["demonstrators", "--preset", "small", "--results-dir", *folders, "--out", str(out),
+                 "--tasks", "breakout", "hopper"]) == 2
+    assert "--tasks hopper: no rows of preset 'small' for demonstrators in any of" in capsys.readouterr().err
