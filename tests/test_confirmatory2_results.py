@@ -8,6 +8,8 @@ from pathlib import Path
 from genil.core.data import DemoSet
 from genil.demos import demonstrator_table
 from genil.demos.archive import archive_dir
+from genil.estimators.stats import iqm
+from genil.infra.results import read_table, table_path
 from genil.methods.registry import preset
 from genil.views.analysis_plan import load_plan
 
@@ -33,3 +35,15 @@ def test_recorded_demonstrators_are_planned_archived_and_pass_the_rule():
         if int(demonstrator) in plan.demonstrators_of(str(task)):  # a planned demonstrator passes the rule
             assert bad < good and demonstrator_table.room_ratio(best, good) >= config.min_room_above_good, (task, demonstrator)
     assert len(archived) == table.groupby(["task", "demonstrator"]).ngroups
+
+
+def test_hoppers_policy_stage_lets_the_true_reward_clear_the_calibration_bar():
+    """The stage the plan chose for Hopper: the ``oracle`` (PPO on the true reward) scores an IQM demonstrator-
+    normalised score of at least 1.5 over at least 5 PPO seeds, each seed a run on every planned demonstrator."""
+    runs = read_table(table_path(RESULTS, PRESET))
+    oracle = runs[(runs["task"] == "hopper") & (runs["method"] == "oracle") & (runs["variant"] == "default")
+                  & (runs["metric"] == "normalized_score")]
+    assert oracle["seed"].nunique() >= 5, "the calibration rows cover five PPO seeds"
+    planned = set(load_plan(RESULTS / PRESET / "analysis.toml").demonstrators_of("hopper"))
+    assert set(oracle["demonstrator"]) == planned
+    assert iqm(oracle["value"].to_numpy(dtype=float)) >= 1.5
