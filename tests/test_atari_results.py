@@ -8,7 +8,7 @@ from pathlib import Path
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
 from genil.demos import demonstrator_table
-from genil.demos.archive import archive_dir
+from genil.demos.archive import restore_demos
 from genil.demos.training import demos_key
 from genil.methods.registry import preset
 from genil.views.analysis_plan import load_plan
@@ -17,11 +17,12 @@ RESULTS = Path(__file__).resolve().parent.parent / "results" / "atari"
 PRESET = "small"
 
 
-def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archived():
+def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archived(tmp_path):
     plan = load_plan(RESULTS / PRESET / "analysis.toml")
     table = demonstrator_table.load(RESULTS, PRESET)
     assert set(table["task"]) <= set(plan.tasks), "only the planned games are trained"
-    archived = {(p.parent.name, p.stem): p for p in archive_dir(RESULTS, PRESET).glob("*/*.npz")}
+    # A restore checks every archived set (one file or joined from its parts) against its rows before it copies any.
+    archived = {(p.parent.parent.name, p.parent.name): p for p, _ in restore_demos(tmp_path, RESULTS, PRESET)}
     summary = demonstrator_table.summary(table)
     for row in summary.to_dict("records"):
         task, demonstrator, key = row["task"], int(row["demonstrator"]), row["demos_key"]
