@@ -7,7 +7,7 @@ from pathlib import Path
 
 from genil.core.data import DemoSet
 from genil.demos import demonstrator_table
-from genil.demos.archive import archive_dir
+from genil.demos.archive import restore_demos
 from genil.estimators.stats import iqm
 from genil.infra.results import read_table, table_path
 from genil.methods.registry import preset
@@ -17,11 +17,12 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS, PRESET = ROOT / "results" / "confirmatory2", "small"
 
 
-def test_recorded_demonstrators_are_planned_archived_and_pass_the_rule():
+def test_recorded_demonstrators_are_planned_archived_and_pass_the_rule(tmp_path):
     plan = load_plan(RESULTS / PRESET / "analysis.toml")
     table = demonstrator_table.load(RESULTS, PRESET)
     assert set(table["task"]) <= set(plan.tasks) and len(table), "the run's demonstrators are recorded"
-    archived = {(p.parent.name, p.stem): p for p in archive_dir(RESULTS, PRESET).glob("*/*.npz")}
+    # A restore checks every archived set (one file or joined from its parts) against its rows before it copies any.
+    archived = {(p.parent.parent.name, p.parent.name): p for p, _ in restore_demos(tmp_path, RESULTS, PRESET)}
     for (task, demonstrator), rows in table.groupby(["task", "demonstrator"]):
         config = preset(PRESET, str(task)).demos
         (key,) = set(rows["demos_key"])

@@ -18,7 +18,7 @@ from test_committed_results import RESULTS_PAGE, assert_page_quotes_table1, asse
 from genil.cli import main as genil_main
 from genil.core.data import DemoSet
 from genil.demos import demonstrator_table
-from genil.demos.archive import archive_dir
+from genil.demos.archive import restore_demos
 from genil.rl.curves import load_curves
 from genil.views.analysis_plan import load_plan
 from paper_figures.__main__ import main as figures_main
@@ -85,13 +85,13 @@ def test_every_planned_cell_has_its_rows_and_stages_and_no_other_cell_has_any(pl
         assert set(PROBES) <= set(rows["metric"]), (task, method, demonstrator)
 
 
-def test_archived_demo_sets_are_the_recorded_demonstrators(plan):
+def test_archived_demo_sets_are_the_recorded_demonstrators(plan, tmp_path):
     """The archived demo sets (``demos restore`` puts them back in a cache) are the very ones behind the rows."""
     table = demonstrator_table.load(RESULTS, PRESET)
-    archived = sorted(archive_dir(RESULTS, PRESET).glob("*/*.npz"))
+    archived = [path for path, _ in restore_demos(tmp_path, RESULTS, PRESET)]  # each set checked against its rows
     assert archived, "the Hopper demo sets are archived beside the rows"
     for path in archived:
-        task, key = path.parent.name, path.stem
+        task, key = path.parent.parent.name, path.parent.name
         recorded = table[(table["task"] == task) & (table["demos_key"] == key)]
         (demonstrator,) = set(recorded["demonstrator"].astype(int))
         assert demonstrator in plan.demonstrators_of(task), (task, demonstrator)

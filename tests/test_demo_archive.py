@@ -184,6 +184,7 @@ def test_skip_recorded_runs_only_the_missing_cell_on_a_fresh_cache(committed):
     assert run_grid(expand(**SPECS), options) == [], "now every cell is recorded"
 
 
+@pytest.mark.slow  # ~12 s; the missing-cell test covers --skip-recorded in the default suite
 def test_skip_recorded_runs_a_cell_cut_to_part_of_its_rows_again(committed):
     """A run writes all its rows at once, so a cell left with one policy row (or one PPO model's) was cut by hand:
     it is not recorded, and it runs again."""

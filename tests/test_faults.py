@@ -225,6 +225,7 @@ def _files(root: Path) -> dict[str, int]:
     return {str(p): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
 
 
+@pytest.mark.slow  # ~12 s; test_reliability's SIGKILL-to-the-grid test covers a stopped grid by default
 def test_sigterm_to_a_grid_parent_stops_its_workers(tmp_path):
     space = workspace(tmp_path / "grid")
     argv = space.argv("grid", "--tasks", TASK, "--methods", "genil", "trex", "--seeds", "0", "1", "--demo-seeds", "0",

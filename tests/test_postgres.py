@@ -86,6 +86,7 @@ def _sweep_rows_once(results: Path, study) -> None:
         assert rows.groupby(["seed", "metric"]).size().eq(1).all(), trial.number
 
 
+@pytest.mark.slow  # ~25 s; the default suite shares a postgres study through the grid workers' test
 def test_sweep_workers_on_postgres_share_one_study_and_survive_a_killed_worker(postgres, run_cache, tmp_path, capsys, processes):
     """Three workers, one SIGKILLed mid-trial and started again: exactly the trial limit, nothing lost or doubled."""
     url = postgres.database("sweep_workers")
@@ -177,7 +178,6 @@ GRID = ["--tasks", "halfcheetah", "--methods", "genil", "trex", "--seeds", "0", 
         "--stage", "extrapolation", *FAST]
 
 
-@pytest.mark.slow  # the local-launcher test below runs two grid workers on one PostgreSQL study too
 def test_two_grid_workers_on_postgres_run_every_cell_once(postgres, run_cache, tmp_path, capsys, processes):
     url = postgres.database("grid_two")
     results = tmp_path / "results"
@@ -272,6 +272,7 @@ def test_a_lost_database_is_one_line_without_thread_tracebacks(postgres, run_cac
     assert err.count("\n") == 1 and err.startswith("error: lost the connection to the Optuna storage"), err
 
 
+@pytest.mark.slow  # ~20 s; the grid-workers test above shares a study on postgres, the sweep's test the launcher
 def test_the_local_launcher_submits_workers_that_run_every_cell_once(postgres, run_cache, tmp_path, capsys):
     """`grid --launcher local --workers 2`: the submission path a SLURM job array takes, with submitit's local
     executor; the two workers share the study, every cell runs once, and the table equals a one-process run."""

@@ -204,6 +204,7 @@ def assert_same_table(got: pd.DataFrame, expected: pd.DataFrame) -> None:
 FIT_OVERRIDES = ("reward.epochs=8",)  # ~0.5 s per epoch: the kill after epoch 1 lands well inside the fit
 
 
+@pytest.mark.slow  # ~15 s; test_pipeline's killed-run test resumes a stage in the default suite
 def test_sigkill_during_reward_learning_then_rerun_equals_an_uninterrupted_run(tmp_path):
     killed = workspace(tmp_path / "killed")
     argv = killed.argv("run", "--task", TASK, "--method", "genil", "--seed", "0", "--preset", "smoke",
@@ -342,6 +343,7 @@ def test_sigkill_during_ppo_then_rerun_equals_an_uninterrupted_run(tmp_path):
 # ----------------------------------------------------------------------------- determinism
 
 
+@pytest.mark.slow  # ~10 s; test_pipeline's test_same_seed_same_rows checks the same in one process
 def test_same_seed_same_rows_in_two_fresh_processes(tmp_path):
     """GenIL (GA + reward learning + extrapolation) from the committed fixture, twice: identical rows and weights."""
     args = ("run", "--task", TASK, "--method", "genil", "--seed", "3", "--demo-seed", str(guard.fixture(f"{TASK}_smoke")["demo_seed"]))

@@ -102,6 +102,16 @@ def kill_mid_trial(load_study, workers: list[subprocess.Popen], timeout: float =
 # Search space
 
 
+@pytest.mark.parametrize("objective, expected", [("extrapolation", 0.9), ("extrapolation_common_length", 0.3),
+                                                  ("policy", 1.5)])
+def test_each_objective_reads_its_own_metric_of_its_stage(objective, expected):
+    rows = pd.DataFrame({"stage": ["extrapolation", "extrapolation", "policy", "policy"],
+                         "metric": ["spearman", "spearman_common_length", "normalized_score", "normalized_score"],
+                         "value": [0.9, 0.3, 1.0, 2.0]})
+    assert sweep.objective_value(rows, objective) == pytest.approx(expected)
+    assert math.isnan(sweep.objective_value(rows[rows["stage"] == "policy"], "extrapolation_common_length"))
+
+
 def test_default_space_samples_valid_configs():
     space = sweep.parse_space()
     assert list(space) == list(sweep.DEFAULT_PARAMS)

@@ -22,7 +22,14 @@ from genil.infra.studies import Heartbeat, mark_worker
 from genil.runs.run_spec import RunSpec
 
 METHOD = "genil"
-OBJECTIVES = ("extrapolation", "policy")
+# objective -> (stage, metric) of the tidy rows it reads; ``extrapolation_common_length`` is the length-free one
+# (the Spearman on every unseen trajectory cut to the shortest's length), for tasks whose episodes end on failure.
+OBJECTIVE_METRICS = {
+    "extrapolation": ("extrapolation", "spearman"),
+    "extrapolation_common_length": ("extrapolation", "spearman_common_length"),
+    "policy": ("policy", "normalized_score"),
+}
+OBJECTIVES = tuple(OBJECTIVE_METRICS)
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 LIVE = (*FINISHED, TrialState.RUNNING, TrialState.WAITING)  # the trials that hold a slot of the limit
 
@@ -31,11 +38,8 @@ Evaluator = Callable[[RunSpec], float]
 
 def objective_value(rows: pd.DataFrame, objective: str) -> float:
     """The objective of one run from its tidy rows (NaN when the run produced none)."""
-    if objective == "extrapolation":
-        values = rows[(rows["stage"] == "extrapolation") & (rows["metric"] == "spearman")]["value"]
-    else:
-        values = rows[(rows["stage"] == "policy") & (rows["metric"] == "normalized_score")]["value"]
-    values = pd.to_numeric(values, errors="coerce")
+    stage, metric = OBJECTIVE_METRICS[objective]
+    values = pd.to_numeric(rows[(rows["stage"] == stage) & (rows["metric"] == metric)]["value"], errors="coerce")
     return float(values.mean()) if len(values) and values.notna().all() else float("nan")
 
 
@@ -43,7 +47,7 @@ def make_evaluator(objective: str, results_dir: Path, cache_dir: Path, command: 
     """The real evaluation: :func:`genil.runs.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
     from genil.runs.runner import execute
 
-    stage = "extrapolation" if objective == "extrapolation" else "policy"
+    stage, _ = OBJECTIVE_METRICS[objective]
 
     def evaluate(spec: RunSpec) -> float:
         result = execute(spec, stage, results_dir=Path(results_dir) / "sweeps", cache_dir=cache_dir,

@@ -132,6 +132,9 @@ def summarise_study(study: optuna.Study, ctx: SweepContext) -> TaskSummary:
 
 OBJECTIVE_TEXT = {
     "extrapolation": "Spearman correlation of learned vs true return on the unseen trajectories",
+    "extrapolation_common_length": ("Spearman correlation of learned vs true return on the unseen trajectories, "
+                                    "each cut to the shortest one's length (no frame count or per-step level can "
+                                    "carry it)"),
     "policy": "mean normalised true score of the PPO models trained on the learned reward",
 }
 
