@@ -174,11 +174,17 @@ def test_registry_errors():
         expand(["halfcheetah"], ["genil"], [], "smoke")
 
 
-def test_atari_runs_all_four_methods_end_to_end(breakout_demos, cache_dir, tmp_path):
+def test_atari_runs_every_methods_own_stages_end_to_end(breakout_demos, cache_dir, tmp_path):
+    """Every method's own stage on Breakout; the CNN PPO of the policy stage runs once, for GenIL, since T-REX and
+    D-REX hand their learned reward to the same stage."""
     options = GridOptions(stage="all", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
-    results = run_grid(expand(["breakout"], list(METHODS), [0], "smoke"), options)
+    results = run_grid(expand(["breakout"], ["genil", "bc"], [0], "smoke"), options)
+    rewards_only = GridOptions(stage="extrapolation", results_dir=tmp_path, cache_dir=cache_dir, quiet=True)
+    run_grid(expand(["breakout"], [m for m in METHODS if m not in ("genil", "bc")], [0], "smoke"), rewards_only)
     runs = load_runs(tmp_path, "smoke")
     assert set(runs["method"]) == set(METHODS)
+    assert set(runs.loc[runs["metric"] == "return_mean", "method"]) == {"genil", "bc"}
+    assert set(runs.loc[runs["metric"] == "spearman", "method"]) == set(METHODS) - {"bc"}
     assert np.isfinite(runs[runs.metric == "return_mean"]["value"]).all()
     genil_run = next(r for r in results if r.spec.method == "genil")
     assert (genil_run.directory / "reward.pt").is_file()
