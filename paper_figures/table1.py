@@ -10,7 +10,9 @@ demonstrators × seeds, intraclass correlation and effective n. The best mean
 of each row is bold. The calibration rows (``oracle``, ``random_reward``) follow in
 their own block, never among the methods, and a normalised-score table gives
 per method the demonstrator-normalised score and the calibrated score
-``(R - R_random) / (R_oracle - R_random)`` (mean over units). The paper's
+``(R - R_random) / (R_oracle - R_random)`` (mean over units). A reward-extrapolation block gives every task
+with extrapolation rows (the Atari games too, whose policy stage needs a GPU) the unseen trajectories' Spearman,
+plain and at a common length, over demonstrators. The paper's
 published numbers follow in a separate, labelled table
 (:mod:`paper_figures.literature`), never in a measured column.
 
@@ -55,6 +57,8 @@ METRIC = "return_mean"
 NEEDS_GPU = "needs a GPU"
 NO_DEMONSTRATORS = "no demonstrators"
 NOT_RUN = "not run"
+EXTRAPOLATION = {"spearman": "Spearman", "spearman_common_length": "Spearman, common length"}
+"""The extrapolation metrics of Table 1's extrapolation block, with their labels."""
 Cells = dict[str, dict[str, tuple[float, float, int | None]]]
 """``cells[task][method] == (mean, std, n)``; ``n`` is None for literature values."""
 
@@ -215,6 +219,33 @@ def normalised_block(runs: pd.DataFrame, tasks: Sequence[str], methods: Sequence
             f"({MISSING} without calibration rows); both the mean over units (seeds).\n\n" + markdown_table(header, rows))
 
 
+def extrapolation_block(runs: pd.DataFrame, tasks: Sequence[str], methods: Sequence[str]) -> str:
+    """Per task, metric of :data:`EXTRAPOLATION` and reward-learning method: mean ± sample std (n) over
+    demonstrators of the extrapolation rows, each demonstrator's value the mean over its seeds."""
+    rows = runs[(runs["stage"] == "extrapolation") & runs["metric"].isin(list(EXTRAPOLATION))]
+    learners = [m for m in methods if m in set(rows["method"])]
+    if not learners:
+        return "No extrapolation rows in these results (`--stage extrapolation` or `--stage all` makes them).\n"
+    header = ["Task", "Metric", *(method_label(m) for m in learners)]
+    body = []
+    for task in tasks:
+        for metric, label in EXTRAPOLATION.items():
+            cells = measured_cells(rows[(rows["task"] == task) & (rows["metric"] == metric)]).get(task)
+            if cells:
+                body.append([task_label(task), label, *(_spread(cells.get(m)) for m in learners)])
+    return ("Learned against true return over each demonstrator's unseen trajectories: mean ± sample std over "
+            "demonstrators (n), each demonstrator's value the mean over its seeds; *common length* cuts every "
+            "unseen trajectory to the shortest one's length, so neither a frame count nor a per-step level of the "
+            "reward can carry the ranking (the primary metric where episodes end on failure).\n\n" + markdown_table(header, body))
+
+
+def _spread(cell: tuple[float, float, int | None] | None) -> str:
+    if cell is None:
+        return MISSING
+    mean, std, n = cell
+    return f"{number(mean, 3)} ± {number(std, 3)} ({n})"
+
+
 def _location_flags(results_dirs: Sequence[Path], preset: str, out_dir: Path) -> str:
     """The ``--results-dir`` and ``--out`` that regenerate a table written away from the default folders."""
     flags = "" if list(map(Path, results_dirs)) == [DEFAULT_RESULTS] else " --results-dir " + " ".join(map(str, results_dirs))
@@ -289,6 +320,9 @@ def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, ta
         "## Normalised scores",
         "",
         normalised_block(runs, measured, method_list),
+        "## Reward extrapolation (unseen trajectories)",
+        "",
+        extrapolation_block(runs, task_list, method_list),
         "## Published numbers (literature values, not measured here)",
         "",
         f"{literature.SOURCE}.",

@@ -73,7 +73,10 @@ def test_all_writes_every_output(figures) -> None:
 
 def test_table1_markdown(figures, markdown_tables) -> None:
     text = (figures / "table1_smoke.md").read_text()
-    measured, nesting, normalised, published = markdown_tables(text)  # no calibration rows here: no calibration table
+    measured, nesting, normalised, extrapolation, published = markdown_tables(text)  # no calibration rows: no table
+    assert extrapolation[0] == ["Task", "Metric", "GenIL", "T-REX", "D-REX"], "BC learns no reward"
+    assert [r[:2] for r in extrapolation[1:]] == [["HalfCheetah", "Spearman"], ["HalfCheetah", "Spearman, common length"]]
+    assert all(cell.endswith("(2)") for r in extrapolation[1:] for cell in r[2:]), "n = the 2 demonstrators"
     assert "No calibration rows in this table" in text
     assert normalised[0][:3] == ["Task", "GenIL score", "GenIL calibrated"] and normalised[1][2] == "—"
     assert measured[0] == ["Task"] + [f"{m} {c}" for m in ("GenIL", "T-REX", "D-REX", "BC") for c in ("Avg", "Std", "n")]
@@ -318,6 +321,12 @@ def test_table1_joins_results_folders_and_marks_a_policy_stage_that_needs_a_gpu(
     assert "Beamrider: needs a GPU: at preset `small` the policy stage (CNN PPO) needs a GPU" in text
     assert f"--results-dir {synthetic_results} {atari}" in text
     assert "needs a GPU" in (out / "table1_small.tex").read_text()
+    # The extrapolation block gives the task whose policy stage needs a GPU its numbers, over its 3 demonstrators.
+    extrapolation = {(r[0], r[1]): r[2:] for r in markdown_tables(text.split("## Reward extrapolation")[1])[0][1:]}
+    assert extrapolation[("Beamrider", "Spearman")] == ["0.500 ± 0.000 (3)"] * 2 + ["—"], "GenIL, T-REX; no D-REX"
+    genil, trex = extrapolation[("HalfCheetah", "Spearman")][:2]
+    assert (genil, trex) == ("0.667 ± 0.000 (3)", "0.333 ± 0.000 (3)"), "the synthetic means / 1.5 (conftest)"
+    assert ("Beamrider", "Spearman, common length") not in extrapolation, "a metric without rows has no row"
     capsys.readouterr()
     assert main(["table1", "--preset", "small", "--results-dir", str(synthetic_results), str(synthetic_results),
                  "--out", str(out)]) == 2
