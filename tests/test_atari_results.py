@@ -10,11 +10,14 @@ from genil.core.tasks import get_task
 from genil.demos import demonstrator_table
 from genil.demos.archive import restore_demos
 from genil.demos.training import demos_key
+from genil.infra.results import read_table, table_path
 from genil.methods.registry import preset
 from genil.views.analysis_plan import load_plan
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "atari"
 PRESET = "small"
+COMPLETE = ("breakout",)
+"""The games whose method grid is complete (a game's grid may be committed in parts while it runs)."""
 
 
 def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archived(tmp_path):
@@ -37,3 +40,18 @@ def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archiv
                                                    demonstrator, key, "")
         merged = rows.merge(now, on=["role", "checkpoint", "episode"], suffixes=("", "_archived"))
         assert len(merged) == len(rows) == len(now) and (merged["true_return"] == merged["true_return_archived"]).all()
+
+
+def test_each_games_method_rows_are_its_planned_grid_at_the_extrapolation_stage_with_probes():
+    """A game's method rows are GenIL, T-REX and D-REX on its planned demonstrators × seeds 0-1, every such cell
+    once its grid is complete (no other demonstrator learns a reward), extrapolation only (the policy stage needs a GPU here), each
+    run with the plan's metrics and the reward probes."""
+    plan = load_plan(RESULTS / PRESET / "analysis.toml")
+    runs = read_table(table_path(RESULTS, PRESET))
+    assert len(runs) and set(runs["stage"]) == {"extrapolation"}
+    for task, rows in runs.groupby("task"):
+        planned = {(m, d, s) for m in ("genil", "trex", "drex") for d in plan.demonstrators_of(str(task)) for s in (0, 1)}
+        cells = set(zip(rows["method"], rows["demonstrator"], rows["seed"], strict=True))
+        assert cells == planned if task in COMPLETE else cells <= planned, task
+        for cell, metrics in rows.groupby(["method", "demonstrator", "seed"])["metric"]:
+            assert {*dict(plan.margins), "probe_noop_vs_good", "probe_random_vs_good"} <= set(metrics), (task, cell)
