@@ -246,6 +246,17 @@ def _spread(cell: tuple[float, float, int | None] | None) -> str:
     return f"{number(mean, 3)} ± {number(std, 3)} ({n})"
 
 
+def _mark_notes(marked: dict[str, str], preset: str) -> list[str]:
+    """One sentence per mark in use: the tasks that carry it and why."""
+    notes = {NEEDS_GPU: f"at preset `{preset}` the policy stage (CNN PPO) needs a GPU, so only the extrapolation "
+                        "stage ran here (Figure 3, the leaderboard, the reward-extrapolation block below)",
+             NO_DEMONSTRATORS: f"preset `{preset}` has no demonstrators for it (`python -m genil config --preset "
+                               f"{preset} --task T` says why)",
+             NOT_RUN: "no runs in these results"}
+    return [f"{', '.join(task_label(t) for t in marked if marked[t] == mark)}: {mark}: {why}."
+            for mark, why in notes.items() if mark in marked.values()]
+
+
 def _location_flags(results_dirs: Sequence[Path], preset: str, out_dir: Path) -> str:
     """The ``--results-dir`` and ``--out`` that regenerate a table written away from the default folders."""
     flags = "" if list(map(Path, results_dirs)) == [DEFAULT_RESULTS] else " --results-dir " + " ".join(map(str, results_dirs))
@@ -290,13 +301,7 @@ def write(results_dirs: Path | Sequence[Path], preset: str, out_dir: Path, *, ta
     all_cells = measured_cells(runs[runs["metric"] == METRIC])
     counted = pd.concat([rows, shown[shown["task"].isin(list(marked))]])
     source = "; ".join(f"`{table_path(d, preset)}`" for d in results_dirs) + f" ({provenance(counted)})"
-    notes = {NEEDS_GPU: f"at preset `{preset}` the policy stage (CNN PPO) needs a GPU, so only the extrapolation "
-                        "stage ran here (Figure 3, the leaderboard)",
-             NO_DEMONSTRATORS: f"preset `{preset}` has no demonstrators for it (`python -m genil config --preset "
-                               f"{preset} --task T` says why)",
-             NOT_RUN: "no runs in these results"}
-    mark_notes = [f"{', '.join(task_label(t) for t in marked if marked[t] == mark)}: {mark}: {why}."
-                  for mark, why in notes.items() if mark in marked.values()]
+    mark_notes = _mark_notes(marked, preset)
     lit_methods = order_methods(m for row in literature.TABLE1.values() for m in row)
     lit_tasks = order_tasks(literature.TABLE1)
     text = "\n".join([
