@@ -16,7 +16,7 @@ from genil.views.analysis_plan import load_plan
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "atari"
 PRESET = "small"
-COMPLETE = ("breakout",)
+COMPLETE = ("breakout", "spaceinvaders")
 """The games whose method grid is complete (a game's grid may be committed in parts while it runs)."""
 
 
