@@ -3,8 +3,13 @@ by the demonstrator rule is archived beside its rows."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
+import pytest
+from test_committed_results import assert_view_regenerates
+
+from genil.cli import main as genil_main
 from genil.core.data import DemoSet
 from genil.core.tasks import get_task
 from genil.demos import demonstrator_table
@@ -55,3 +60,13 @@ def test_each_games_method_rows_are_its_planned_grid_at_the_extrapolation_stage_
         assert cells == planned if task in COMPLETE else cells <= planned, task
         for cell, metrics in rows.groupby(["method", "demonstrator", "seed"])["metric"]:
             assert {*dict(plan.margins), "probe_noop_vs_good", "probe_random_vs_good"} <= set(metrics), (task, cell)
+
+
+@pytest.mark.parametrize("view", ["analysis_atari.md", "analysis_atari.csv"])
+def test_the_committed_atari_report_is_what_compare_plan_regenerates(view, tmp_path):
+    work = tmp_path / "results" / "atari" / PRESET
+    shutil.copytree(RESULTS / PRESET, work, ignore=shutil.ignore_patterns("demo_sets", "sweep*"))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(tmp_path)
+        assert genil_main(["compare", "--plan", "--preset", PRESET, "--results-dir", "results/atari", "--quiet"]) == 0
+    assert_view_regenerates(work / view, RESULTS / PRESET / view)
