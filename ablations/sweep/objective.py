@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import optuna
@@ -22,14 +22,28 @@ from genil.infra.studies import Heartbeat, mark_worker
 from genil.runs.run_spec import RunSpec
 
 METHOD = "genil"
-# objective -> (stage, metric) of the tidy rows it reads; ``extrapolation_common_length`` is the length-free one
-# (the Spearman on every unseen trajectory cut to the shortest's length), for tasks whose episodes end on failure.
-OBJECTIVE_METRICS = {
-    "extrapolation": ("extrapolation", "spearman"),
-    "extrapolation_common_length": ("extrapolation", "spearman_common_length"),
-    "policy": ("policy", "normalized_score"),
+
+
+class ObjectiveSpec(NamedTuple):
+    """What an objective reads (the tidy rows of ``stage`` with ``metric``) and how the summary states it."""
+
+    stage: str
+    metric: str
+    description: str
+
+
+# ``extrapolation_common_length`` is the length-free one, for tasks whose episodes end on failure.
+OBJECTIVE_SPECS = {
+    "extrapolation": ObjectiveSpec(
+        "extrapolation", "spearman", "Spearman correlation of learned vs true return on the unseen trajectories"),
+    "extrapolation_common_length": ObjectiveSpec(
+        "extrapolation", "spearman_common_length",
+        "Spearman correlation of learned vs true return on the unseen trajectories, each cut to the shortest one's "
+        "length (no frame count or per-step level can carry it)"),
+    "policy": ObjectiveSpec(
+        "policy", "normalized_score", "mean normalised true score of the PPO models trained on the learned reward"),
 }
-OBJECTIVES = tuple(OBJECTIVE_METRICS)
+OBJECTIVES = tuple(OBJECTIVE_SPECS)
 FINISHED = (TrialState.COMPLETE, TrialState.PRUNED)
 LIVE = (*FINISHED, TrialState.RUNNING, TrialState.WAITING)  # the trials that hold a slot of the limit
 
@@ -38,7 +52,7 @@ Evaluator = Callable[[RunSpec], float]
 
 def objective_value(rows: pd.DataFrame, objective: str) -> float:
     """The objective of one run from its tidy rows (NaN when the run produced none)."""
-    stage, metric = OBJECTIVE_METRICS[objective]
+    stage, metric, _ = OBJECTIVE_SPECS[objective]
     values = pd.to_numeric(rows[(rows["stage"] == stage) & (rows["metric"] == metric)]["value"], errors="coerce")
     return float(values.mean()) if len(values) and values.notna().all() else float("nan")
 
@@ -47,7 +61,7 @@ def make_evaluator(objective: str, results_dir: Path, cache_dir: Path, command: 
     """The real evaluation: :func:`genil.runs.runner.execute` (cached by content) into ``<results-dir>/sweeps``."""
     from genil.runs.runner import execute
 
-    stage, _ = OBJECTIVE_METRICS[objective]
+    stage = OBJECTIVE_SPECS[objective].stage
 
     def evaluate(spec: RunSpec) -> float:
         result = execute(spec, stage, results_dir=Path(results_dir) / "sweeps", cache_dir=cache_dir,

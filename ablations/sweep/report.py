@@ -14,7 +14,7 @@ import pandas as pd
 from optuna.trial import FrozenTrial, TrialState
 
 from ablations.sweep.heldout import HELDOUT_SEED_BASE, format_value, seed_range
-from ablations.sweep.objective import SweepContext
+from ablations.sweep.objective import OBJECTIVE_SPECS, SweepContext
 from ablations.sweep.space import PARAMETERS, format_params
 from genil.infra.studies import optuna_experimental
 
@@ -130,20 +130,11 @@ def summarise_study(study: optuna.Study, ctx: SweepContext) -> TaskSummary:
                        study.user_attrs.get("heldout"), importance, method, tuple(ctx.seeds))
 
 
-OBJECTIVE_TEXT = {
-    "extrapolation": "Spearman correlation of learned vs true return on the unseen trajectories",
-    "extrapolation_common_length": ("Spearman correlation of learned vs true return on the unseen trajectories, "
-                                    "each cut to the shortest one's length (no frame count or per-step level can "
-                                    "carry it)"),
-    "policy": "mean normalised true score of the PPO models trained on the learned reward",
-}
-
-
 def summary_markdown(summaries: Sequence[TaskSummary], objective: str, preset: str) -> str:
     lines = [
         f"# GenIL hyper-parameter sweep: objective `{objective}`, preset `{preset}`",
         "",
-        f"Objective: {OBJECTIVE_TEXT[objective]} (higher is better).",
+        f"Objective: {OBJECTIVE_SPECS[objective].description} (higher is better).",
         f"*Tuned* is the best trial's mean over the trial seeds (optimistically biased: it is the maximum over "
         f"trials). *Expected* is that configuration re-run on fresh seeds (from {HELDOUT_SEED_BASE} on) that no "
         "trial used: report this one. *Default* is the preset's own configuration on the same fresh seeds.",
