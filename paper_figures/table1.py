@@ -227,12 +227,9 @@ def extrapolation_block(runs: pd.DataFrame, tasks: Sequence[str], methods: Seque
     if not learners:
         return "No extrapolation rows in these results (`--stage extrapolation` or `--stage all` makes them).\n"
     header = ["Task", "Metric", *(method_label(m) for m in learners)]
-    body = []
-    for task in tasks:
-        for metric, label in EXTRAPOLATION.items():
-            cells = measured_cells(rows[(rows["task"] == task) & (rows["metric"] == metric)]).get(task)
-            if cells:
-                body.append([task_label(task), label, *(_spread(cells.get(m)) for m in learners)])
+    cells = {metric: measured_cells(rows[rows["metric"] == metric]) for metric in EXTRAPOLATION}
+    body = [[task_label(task), label, *(_spread(cells[metric][task].get(m)) for m in learners)]
+            for task in tasks for metric, label in EXTRAPOLATION.items() if task in cells[metric]]
     return ("Learned against true return over each demonstrator's unseen trajectories: mean ± sample std over "
             "demonstrators (n), each demonstrator's value the mean over its seeds; *common length* cuts every "
             "unseen trajectory to the shortest one's length, so neither a frame count nor a per-step level of the "
