@@ -21,8 +21,6 @@ from genil.views.analysis_plan import load_plan
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "atari"
 PRESET = "small"
-COMPLETE = ("breakout", "spaceinvaders")
-"""The games whose method grid is complete (a game's grid may be committed in parts while it runs)."""
 
 
 def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archived(tmp_path):
@@ -48,25 +46,33 @@ def test_the_atari_demonstrators_are_the_presets_and_those_that_count_are_archiv
 
 
 def test_each_games_method_rows_are_its_planned_grid_at_the_extrapolation_stage_with_probes():
-    """A game's method rows are GenIL, T-REX and D-REX on its planned demonstrators × seeds 0-1, every such cell
-    once its grid is complete (no other demonstrator learns a reward), extrapolation only (the policy stage needs a GPU here), each
-    run with the plan's metrics and the reward probes."""
+    """Each planned game's method rows are GenIL, T-REX and D-REX on exactly its planned demonstrators × seeds 0-1
+    (no other demonstrator learns a reward), extrapolation only (the policy stage needs a GPU here), each run with
+    the plan's metrics and the reward probes."""
     plan = load_plan(RESULTS / PRESET / "analysis.toml")
     runs = read_table(table_path(RESULTS, PRESET))
     assert len(runs) and set(runs["stage"]) == {"extrapolation"}
+    assert set(runs["task"]) == set(plan.tasks)
     for task, rows in runs.groupby("task"):
         planned = {(m, d, s) for m in ("genil", "trex", "drex") for d in plan.demonstrators_of(str(task)) for s in (0, 1)}
         cells = set(zip(rows["method"], rows["demonstrator"], rows["seed"], strict=True))
-        assert cells == planned if task in COMPLETE else cells <= planned, task
+        assert cells == planned, task
         for cell, metrics in rows.groupby(["method", "demonstrator", "seed"])["metric"]:
             assert {*dict(plan.margins), "probe_noop_vs_good", "probe_random_vs_good"} <= set(metrics), (task, cell)
 
 
-@pytest.mark.parametrize("view", ["analysis_atari.md", "analysis_atari.csv"])
-def test_the_committed_atari_report_is_what_compare_plan_regenerates(view, tmp_path):
-    work = tmp_path / "results" / "atari" / PRESET
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory) -> Path:
+    """``compare --plan`` on a copy of the committed Atari tables; the copy's preset folder."""
+    root = tmp_path_factory.mktemp("atari")
+    work = root / "results" / "atari" / PRESET
     shutil.copytree(RESULTS / PRESET, work, ignore=shutil.ignore_patterns("demo_sets", "sweep*"))
     with pytest.MonkeyPatch.context() as patch:
-        patch.chdir(tmp_path)
+        patch.chdir(root)
         assert genil_main(["compare", "--plan", "--preset", PRESET, "--results-dir", "results/atari", "--quiet"]) == 0
-    assert_view_regenerates(work / view, RESULTS / PRESET / view)
+    return work
+
+
+@pytest.mark.parametrize("view", ["analysis_atari.md", "analysis_atari.csv"])
+def test_the_committed_atari_report_is_what_compare_plan_regenerates(view, regenerated):
+    assert_view_regenerates(regenerated / view, RESULTS / PRESET / view)
